@@ -1,0 +1,2 @@
+def main(argv=None):
+    raise SystemExit("nfwm: the command line is not built yet")

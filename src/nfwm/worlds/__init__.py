@@ -1,0 +1,1 @@
+"""The worlds of the paper, each a parameter dataclass plus pure batched functions."""
