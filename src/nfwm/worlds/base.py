@@ -111,7 +111,12 @@ class World:
         return render.union(self.layers(state), dim=1).unsqueeze(1)
 
     def caught(self, state: Tensor) -> Optional[Tensor]:
+        """(B,) bool where the world has a catch event (the arm), else None."""
         return None
+
+    def terminated(self, state: Tensor) -> Tensor:
+        """(B,) bool: the episode has ended (a catch or a miss for the arm; never for the others)."""
+        return torch.zeros(state.shape[0], dtype=torch.bool, device=state.device)
 
     def simulate(
         self,
