@@ -1,0 +1,406 @@
+"""results_macros.tex: the paper's macro names, its number formats, and a writer for our own values.
+
+The paper's LaTeX reads every number from `results_macros.tex` through
+\\newcommand macros. `render_macros` writes that file with exactly the paper's
+macro names, in its section order and comment layout, so the paper's sources
+compile unchanged against a reproduction. The paper's own file ships beside this
+module (paper_macros.tex) and `paper_macros` reads it.
+
+    MACRO_SPECS[name] = MacroSpec(name, fmt, key, description, section)
+        fmt   which formatter writes the value (FORMATTERS[fmt])
+        key   where the number lives in a results dict, dotted: "ballistic.neural_field.pred_loss.median"
+    render_macros({name: number or None})   the file text; a missing value is a visible \\textbf{??}
+    render_results(results)                 the same from a nested results dict, through the keys
+    paper_values()                          the paper's own numbers by key (most precise macro of each)
+
+Several macros print one number in two ways (a median as 0.000933 and as
+9.33 \\times 10^{-4}; a p-value as 0.0028 and as p = 0.003): they share a key.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from importlib import resources
+from typing import Callable, Mapping, Optional
+
+MISSING = r"\textbf{??}"
+"""What a macro holds when its value was not measured: visible in the PDF, never a number."""
+
+MOTOR_CHANNELS = ("shoulder_C", "shoulder_R", "elbow_C", "elbow_R")
+"""The arm's motor commands in the order of the first four field channels; keys of the body-schema results."""
+
+
+# --------------------------------------------------------------------------- formatters
+
+
+def fixed(x: float, digits: int) -> str:
+    """x with `digits` decimals, never '-0.00' (a negative that rounds to zero prints unsigned)."""
+    s = f"{x:.{digits}f}"
+    return s[1:] if s.startswith("-") and float(s) == 0 else s
+
+
+def format_loss(x: float) -> str:
+    """A loss with 6 decimals: 0.000933."""
+    return fixed(x, 6)
+
+
+def format_sci(x: float) -> str:
+    """Scientific with 3 significant digits, LaTeX math: 9.33 \\times 10^{-4}."""
+    mantissa, exponent = f"{x:.2e}".split("e")
+    return rf"{mantissa} \times 10^{{{int(exponent)}}}"
+
+
+def format_percent(x: float) -> str:
+    """A fraction as a percentage with 1 decimal and an escaped sign: 0.815 -> 81.5\\%."""
+    return fixed(100.0 * x, 1) + r"\%"
+
+
+def format_rate(x: float) -> str:
+    """A raw rate with 3 decimals: 0.815, 0.460."""
+    return fixed(x, 3)
+
+
+def format_p_value(p: float) -> str:
+    """A raw p-value with 4 decimals: 0.0002, 0.1212, 0.0000."""
+    return fixed(p, 4)
+
+
+def format_p(p: float) -> str:
+    """The p of the text. One rule gives all of the paper's cases:
+
+    p < 0.001          -> "p < 0.001"   (0.0002, 0.0000)
+    0.001 <= p < 0.01  -> 3 decimals    (0.0028 -> p = 0.003, 0.0020 -> p = 0.002)
+    p >= 0.01          -> 2 decimals    (0.1212 -> p = 0.12, 0.0634 -> p = 0.06, 0.9580 -> p = 0.96)
+
+    The band is chosen on the unrounded p, so 0.0096 prints as p = 0.010.
+    """
+    if p < 0.001:
+        return "p < 0.001"
+    return f"p = {p:.3f}" if p < 0.01 else f"p = {p:.2f}"
+
+
+def format_u(u: float) -> str:
+    """A Mann-Whitney U as an integer: 0, 29, 23038 (a tied half rounds to even)."""
+    return f"{u:.0f}"
+
+
+def format_w(w: float) -> str:
+    """A Wilcoxon W+ with 1 decimal: 42.0."""
+    return fixed(w, 1)
+
+
+def format_2dp(x: float) -> str:
+    """2 decimals: selectivities (1.24), displacements in pixels (2.06), Spearman's rho (-0.25)."""
+    return fixed(x, 2)
+
+
+def format_ratio(x: float) -> str:
+    """1 decimal: the max-displacement ratio (10.7) and the teleport threshold in pixels (3.0)."""
+    return fixed(x, 1)
+
+
+def format_count(n: float) -> str:
+    """A count as an integer: 10, 100."""
+    return str(int(round(n)))
+
+
+FORMATTERS: dict[str, Callable[[float], str]] = {
+    "loss": format_loss,
+    "sci": format_sci,
+    "percent": format_percent,
+    "rate": format_rate,
+    "p_value": format_p_value,
+    "p": format_p,
+    "U": format_u,
+    "W": format_w,
+    "selectivity": format_2dp,
+    "rho": format_2dp,
+    "displacement": format_2dp,
+    "ratio": format_ratio,
+    "count": format_count,
+}
+
+
+def is_missing(value) -> bool:
+    """None, NaN or an infinity: nothing that can be printed as a measured number."""
+    if value is None:
+        return True
+    try:
+        return not math.isfinite(float(value))
+    except (TypeError, ValueError):
+        return True
+
+
+def format_value(fmt: str, value) -> Optional[str]:
+    """FORMATTERS[fmt](value), or None when the value is missing."""
+    return None if is_missing(value) else FORMATTERS[fmt](float(value))
+
+
+# --------------------------------------------------------------------------- the paper's macros
+
+
+@dataclass(frozen=True)
+class MacroSpec:
+    name: str
+    """The macro's name without the backslash, exactly as in the paper."""
+    fmt: str
+    """Key into FORMATTERS."""
+    key: str
+    """Dotted path of the number in a results dict."""
+    description: str
+    """What the number is."""
+    section: str
+    """The comment heading the macro sits under in results_macros.tex."""
+
+
+STAT_SUFFIXES = (("Median", "median"), ("Mean", "mean"), ("Std", "std"), ("IQRLow", "iqr_low"), ("IQRHigh", "iqr_high"))
+STAT_WORDS = {"median": "median", "mean": "mean", "std": "std (ddof=0)", "iqr_low": "25th percentile", "iqr_high": "75th percentile"}
+MODELS = {"NF": ("neural_field", "neural field"), "VAE": ("vae_lstm", "VAE-LSTM"), "Physics": ("physics", "physics baseline")}
+
+
+def build_sections() -> list[tuple[str, list[tuple[str, str, str, str]]]]:
+    """The paper's file as (section title, [(name, fmt, key, description)]) in its order."""
+    sections = []
+
+    for task, title in (("ballistic", "Ballistic Prediction Task"), ("puck", "Puck Prediction Task")):
+        rows = []
+        for tag in ("NF", "VAE"):
+            model, label = MODELS[tag]
+            for suffix, stat in STAT_SUFFIXES:
+                rows.append((f"{task}{tag}PredLoss{suffix}", "loss", f"{task}.{model}.pred_loss.{stat}",
+                             f"{task}: {label} blind prediction MSE over seeds, {STAT_WORDS[stat]}"))
+            rows.append((f"{task}{tag}PredLossMedianSci", "sci", f"{task}.{model}.pred_loss.median",
+                         f"{task}: {label} blind prediction MSE over seeds, median (scientific)"))
+        rows += [
+            (f"{task}TestU", "U", f"{task}.nf_vs_vae.U", f"{task}: Mann-Whitney U of neural field vs VAE-LSTM losses"),
+            (f"{task}TestP", "p_value", f"{task}.nf_vs_vae.p", f"{task}: its two-sided p"),
+            (f"{task}TestPFormatted", "p", f"{task}.nf_vs_vae.p", f"{task}: its p as written in the text"),
+        ]
+        sections.append((title, rows))
+
+    rows = []
+    for tag in ("NF", "VAE", "Physics"):
+        model, label = MODELS[tag]
+        base = f"catching.{model}.catch_rate"
+        what = f"catching: {label} real-physics catch rate over seeds"
+        rows += [
+            (f"dpmc{tag}CatchMedian", "percent", f"{base}.median", f"{what}, median"),
+            (f"dpmc{tag}CatchMedianRaw", "rate", f"{base}.median", f"{what}, median (raw fraction)"),
+            (f"dpmc{tag}CatchIQRLow", "percent", f"{base}.iqr_low", f"{what}, 25th percentile"),
+            (f"dpmc{tag}CatchIQRHigh", "percent", f"{base}.iqr_high", f"{what}, 75th percentile"),
+            (f"dpmc{tag}CatchMean", "percent", f"{base}.mean", f"{what}, mean"),
+            (f"dpmc{tag}CatchStd", "percent", f"{base}.std", f"{what}, std (ddof=0)"),
+        ]
+    for other, key, label in (("VAE", "nf_vs_vae", "VAE-LSTM"), ("Physics", "nf_vs_physics", "physics baseline")):
+        rows += [
+            (f"dpmcNFvs{other}TestU", "U", f"catching.{key}.U", f"catching: Mann-Whitney U of neural field vs {label} catch rates"),
+            (f"dpmcNFvs{other}TestP", "p_value", f"catching.{key}.p", "catching: its two-sided p"),
+            (f"dpmcNFvs{other}TestPFormatted", "p", f"catching.{key}.p", "catching: its p as written in the text"),
+        ]
+    sections.append(("DPMC Controller Task", rows))
+
+    sections.append(("Derived Metrics", [
+        (f"dpmc{tag}TransferEfficiency", "percent", f"catching.{MODELS[tag][0]}.transfer_efficiency",
+         f"catching: median {MODELS[tag][1]} catch rate / median physics-baseline catch rate")
+        for tag in ("NF", "VAE")
+    ]))
+
+    what = "body schema: overall selectivity per seed (mean of the 4 motor channels)"
+    rows = [(f"bodySchemaSelectivity{suffix}", "selectivity", f"body_schema.selectivity.{stat}", f"{what}, {STAT_WORDS[stat]}")
+            for suffix, stat in STAT_SUFFIXES]
+    rows += [
+        ("bodySchemaNumSeeds", "count", "body_schema.selectivity.n", "body schema: number of seeds"),
+        ("bodySchemaTestW", "W", "body_schema.vs_one.W", "body schema: Wilcoxon W+ of overall selectivity - 1"),
+        ("bodySchemaTestP", "p_value", "body_schema.vs_one.p", "body schema: its one-sided (greater) exact p"),
+        ("bodySchemaTestPFormatted", "p", "body_schema.vs_one.p", "body schema: its p as written in the text"),
+    ]
+    for channel in MOTOR_CHANNELS:
+        camel = "".join(part.capitalize() if part.islower() else part for part in channel.split("_"))  # ShoulderC
+        for suffix, stat in STAT_SUFFIXES[:3]:
+            rows.append((f"bodySchema{camel}Selectivity{suffix}", "selectivity", f"body_schema.{channel}.selectivity.{stat}",
+                         f"body schema: {channel} channel selectivity over seeds, {STAT_WORDS[stat]}"))
+    for channel in MOTOR_CHANNELS:
+        camel = "".join(part.capitalize() if part.islower() else part for part in channel.split("_"))
+        rows += [
+            (f"bodySchema{camel}TestP", "p_value", f"body_schema.{channel}.vs_one.p",
+             f"body schema: one-sided exact Wilcoxon p of {channel} selectivity > 1"),
+            (f"bodySchema{camel}TestPFormatted", "p", f"body_schema.{channel}.vs_one.p", "body schema: its p as written in the text"),
+        ]
+    rows += [
+        ("bodySchemaLossCorrelationRho", "rho", "body_schema.loss_correlation.rho",
+         "body schema: Spearman rho of world-model loss vs overall selectivity over seeds"),
+        ("bodySchemaLossCorrelationP", "p_value", "body_schema.loss_correlation.p", "body schema: its two-sided p"),
+        ("bodySchemaLossCorrelationPFormatted", "p", "body_schema.loss_correlation.p", "body schema: its p as written in the text"),
+    ]
+    sections.append(("Body Schema Selectivity (Experiment 4)", rows))
+
+    rows = []
+    for tag in ("NF", "VAE"):
+        model, label = MODELS[tag]
+        what = f"failure: {label} centroid displacement per blind step, pixels, pooled over seeds and sequences"
+        rows += [
+            (f"failure{tag}MeanDisp", "displacement", f"failure.{model}.mean", f"{what}, mean"),
+            (f"failure{tag}MedianDisp", "displacement", f"failure.{model}.median", f"{what}, median"),
+            (f"failure{tag}MaxDisp", "displacement", f"failure.{model}.max", f"{what}, max"),
+            (f"failure{tag}PNinetyFiveDisp", "displacement", f"failure.{model}.p95", f"{what}, 95th percentile"),
+            (f"failure{tag}TeleportRate", "percent", f"failure.{model}.teleport_rate_frame",
+             f"failure: {label} fraction of blind steps over the threshold"),
+            (f"failure{tag}SeqTeleportRate", "percent", f"failure.{model}.teleport_rate_sequence",
+             f"failure: {label} fraction of sequences with any step over the threshold"),
+        ]
+    rows += [
+        ("failureMaxDispRatio", "ratio", "failure.max_ratio", "failure: VAE-LSTM max displacement / neural field max displacement"),
+        ("failureThreshold", "ratio", "failure.threshold_px", "failure: teleport threshold, pixels"),
+        ("failureTestU", "U", "failure.test.U",
+         "failure: Mann-Whitney U of VAE-LSTM vs neural field per-sequence max displacement (the paper does not name the samples)"),
+        ("failureTestP", "p_value", "failure.test.p", "failure: its two-sided p"),
+        ("failureTestPFormatted", "p", "failure.test.p", "failure: its p as written in the text"),
+    ]
+    sections.append(("Failure Mode Analysis (Prediction Discontinuity)", rows))
+
+    sections.append(("Sample Sizes", [
+        ("numSeeds", "count", "n_seeds", "seeds per model and experiment"),
+        ("numEpisodesPerSeed", "count", "catching.n_episodes", "real-physics evaluation episodes per catching policy"),
+    ]))
+    return sections
+
+
+SECTIONS: list[tuple[str, list[str]]] = []
+"""(section title, [macro names]) in the paper's order."""
+MACRO_SPECS: dict[str, MacroSpec] = {}
+"""Every macro of the paper's results_macros.tex, in its order."""
+for _title, _rows in build_sections():
+    SECTIONS.append((_title, [r[0] for r in _rows]))
+    for _name, _fmt, _key, _description in _rows:
+        MACRO_SPECS[_name] = MacroSpec(_name, _fmt, _key, _description, _title)
+del _title, _rows, _name, _fmt, _key, _description
+
+RULE = "% " + "=" * 77
+
+
+# --------------------------------------------------------------------------- reading
+
+
+MACRO_LINE = re.compile(r"^\\newcommand\{\\([A-Za-z]+)\}\{(.*)\}\s*$", re.MULTILINE)
+
+
+def parse_macros(text: str) -> dict[str, str]:
+    """{name: value string} of every `\\newcommand{\\name}{value}` line of `text`, in order."""
+    return {m.group(1): m.group(2) for m in MACRO_LINE.finditer(text)}
+
+
+def paper_macros_text() -> str:
+    """The paper's results_macros.tex, verbatim (shipped as nfwm/analysis/paper_macros.tex)."""
+    return resources.files("nfwm.analysis").joinpath("paper_macros.tex").read_text(encoding="utf-8")
+
+
+def paper_macros() -> dict[str, str]:
+    """The paper's macros: {name: value string as printed}."""
+    return parse_macros(paper_macros_text())
+
+
+def macro_number(text: str) -> float:
+    """The number a macro value prints: '81.5\\%' -> 0.815, '9.33 \\times 10^{-4}' -> 0.000933, 'p = 0.12' -> 0.12.
+
+    'p < 0.001' is a bound, not a value: it gives NaN.
+    """
+    s = text.strip()
+    if s.startswith("p <"):
+        return float("nan")
+    s = s.removeprefix("p =").strip()
+    if s.endswith(r"\%"):
+        return float(s[:-2]) / 100.0
+    m = re.fullmatch(r"(-?[\d.]+)\s*\\times\s*10\^\{(-?\d+)\}", s)
+    if m:
+        return float(m.group(1)) * 10.0 ** int(m.group(2))
+    return float(s)
+
+
+def significant_digits(text: str) -> int:
+    """How many significant digits a macro value prints: '0.003941' -> 4, '9.33 \\times 10^{-4}' -> 3, '0.0000' -> 0.
+
+    A bound ('p < 0.001') prints none and gives -1.
+    """
+    s = text.strip()
+    if s.startswith("p <"):
+        return -1
+    s = s.removeprefix("p =").strip().split("\\times")[0].removesuffix("\\%")
+    return len(re.sub(r"[^0-9]", "", s).lstrip("0"))
+
+
+def paper_values() -> dict[str, float]:
+    """The paper's numbers by results key, each read from the macro that prints it with the most digits.
+
+    The puck's loss median comes from its scientific macro (5.52e-5 rather than
+    0.000055), the ballistic VAE-LSTM's from the plain one (0.003941 rather than
+    3.94e-3), a p-value from its 4-decimal macro. Feeding these to render_results
+    gives back the paper's file body exactly.
+    """
+    printed, best = paper_macros(), {}
+    for name, spec in MACRO_SPECS.items():
+        digits = significant_digits(printed[name])
+        if spec.key not in best or digits > best[spec.key][0]:
+            best[spec.key] = (digits, macro_number(printed[name]))
+    return {key: value for key, (_, value) in best.items()}
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def lookup(results: Mapping, key: str):
+    """results[key] for a flat dict with dotted keys, else the nested results["a"]["b"]...; None if absent."""
+    if key in results:
+        return results[key]
+    node = results
+    for part in key.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def values_from_results(results: Mapping) -> dict[str, object]:
+    """{macro name: number or None} from a results dict, through each MacroSpec's key."""
+    return {name: lookup(results, spec.key) for name, spec in MACRO_SPECS.items()}
+
+
+def render_macros(values: Mapping[str, object], header: str = "") -> str:
+    """The text of results_macros.tex: the paper's macro names, sections and comment layout.
+
+    values: {macro name: number or None}; a name it lacks, None, NaN or inf is
+    missing and is written as \\textbf{??} and listed on a `% MISSING:` line
+    after the header. header: comment lines to open the file with (a '% ' is
+    added to lines that lack one); by default one line naming this function.
+    A name that is not one of the paper's macros is an error, to catch typos.
+    """
+    unknown = sorted(set(values) - set(MACRO_SPECS))
+    if unknown:
+        raise KeyError(f"not macros of the paper's results_macros.tex: {', '.join(unknown)}")
+    head = header.strip("\n").splitlines() if header.strip() else ["Generated by nfwm.analysis.macros.render_macros"]
+    lines = [line if line.startswith("%") else f"% {line}" for line in head]
+    body, missing = [], []
+    for i, (title, names) in enumerate(SECTIONS):
+        if i:
+            body.append("")
+        body += [RULE, f"% {title}", RULE]
+        for name in names:
+            text = format_value(MACRO_SPECS[name].fmt, values.get(name))
+            if text is None:
+                missing.append(name)
+                text = MISSING
+            body.append(rf"\newcommand{{\{name}}}{{{text}}}")
+    if missing:
+        lines.append(f"% MISSING: {', '.join(missing)}")
+    return "\n".join(lines + [""] + body) + "\n"
+
+
+def render_results(results: Mapping, header: str = "") -> str:
+    """render_macros(values_from_results(results), header): the file straight from a results dict."""
+    return render_macros(values_from_results(results), header)
+
+
+def missing_macros(text: str) -> list[str]:
+    """Names of the macros a rendered file writes as \\textbf{??}."""
+    return [name for name, value in parse_macros(text).items() if value == MISSING]
