@@ -117,3 +117,8 @@ def file_lock(path: str | os.PathLike, blocking: bool = False) -> Iterator[bool]
         yield taken
     finally:
         os.close(fd)
+
+
+def atomic_write_jsonl(path: str | os.PathLike, records: list[dict]) -> None:
+    """Replace a JSON-lines file at once (in the format `append_jsonl` writes)."""
+    atomic_write_text(path, "".join(json.dumps(r, allow_nan=True) + "\n" for r in records))

@@ -1,0 +1,519 @@
+"""The typed run configuration: dataclasses, TOML presets, layering, overrides, validation.
+
+A run is fully described by a `RunConfig`. It is resolved from a preset (a TOML
+file shipped as package data, `nfwm/configs/<name>.toml`, or any path) in layers,
+each overriding the one before:
+
+    dataclass defaults
+      <- [<experiment>]                     e.g. [prediction]
+      <- [<experiment>.<world>]             e.g. [prediction.ballistic]
+      <- [<experiment>.<model>]             e.g. [prediction.neural_field]
+      <- [<experiment>.<world>.<model>]     e.g. [prediction.ballistic.vae_lstm]
+      <- overrides                          e.g. train.lr=3e-4
+
+Each layer holds the sections `data`, `train`, `model` (only `model.kwargs`) and
+`extra`. Every key and every value type is checked where it comes from, so a typo
+fails at once with a one-line `NfwmError` naming the full key and the file table
+or override it came from. `data.world`, `model.kwargs` and `extra` are free
+tables: the world, the model and the experiment they configure check them.
+
+`to_toml` writes a resolved config back (`config.toml` of a run directory) and
+`from_dict(tomllib.loads(...))` reads it; `config_hash` fingerprints everything
+that determines the trained weights, so a checkpoint from another config is refused.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import math
+import re
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+from .io import NfwmError, atomic_write_text
+
+EXPERIMENTS = ("prediction", "catching")
+SECTIONS = ("data", "train", "model", "extra")
+# Keys a preset may hold at its top level besides the experiment tables.
+PRESET_TOP_KEYS = ("sweep", "description")
+# Settings that change how a run is executed or logged, never the weights it trains.
+NOT_HASHED = {"preset": None, "train": ("device", "threads", "log_every", "eval_every", "checkpoint_every")}
+
+
+@dataclass
+class DataConfig:
+    """The sequences a world model is trained and evaluated on."""
+
+    n_train: int = 256
+    """Number of training sequences."""
+    n_test: int = 64
+    """Number of held-out evaluation sequences."""
+    seq_len: int = 50
+    """Frames per sequence (observed + blind)."""
+    n_observed: int = 3
+    """Frames the model sees before it runs blind (the paper: 3)."""
+    world: dict = field(default_factory=dict)
+    """Overrides of the world's parameter dataclass (checked by the world)."""
+
+
+@dataclass
+class TrainConfig:
+    """The optimiser, the schedule, the horizon curriculum and the run's cadence."""
+
+    steps: int = 500
+    """Optimiser steps per training stage (a two-stage model trains 2 x steps)."""
+    batch_size: int = 16
+    """Sequences per minibatch."""
+    lr: float = 1e-3
+    """Peak Adam learning rate."""
+    lr_schedule: Literal["constant", "cosine"] = "cosine"
+    """After warmup: hold the peak ("constant") or decay it to 0 by a half cosine ("cosine")."""
+    warmup_steps: int = 0
+    """Linear warmup from lr / warmup_steps to lr over this many steps (0 = none)."""
+    grad_clip: float = 1.0
+    """Clip the global gradient norm to this value (0 = off)."""
+    horizon_start: int = 1
+    """Blind steps trained on at the start of the curriculum."""
+    horizon_ramp_steps: int = 0
+    """Steps over which the blind horizon grows linearly from horizon_start to
+    seq_len - n_observed (0 = the full horizon from the start)."""
+    checkpoint_every: int = 100
+    """Write checkpoint.pt every this many steps (0 = only at the end of each stage)."""
+    log_every: int = 10
+    """Append a line to metrics.jsonl every this many steps."""
+    eval_every: int = 0
+    """Call the evaluation function every this many steps (0 = only at the end of each stage)."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Where to train: "auto" takes CUDA when available."""
+    threads: int = 0
+    """torch.set_num_threads for the run (0 = leave torch's default)."""
+
+
+@dataclass
+class ModelConfig:
+    """Which world model, and its constructor arguments."""
+
+    name: str = "neural_field"
+    """Registered model name, passed to nfwm.models.build_model."""
+    kwargs: dict = field(default_factory=dict)
+    """Constructor keyword arguments (checked by the model)."""
+
+
+@dataclass
+class RunConfig:
+    """Everything that defines one run: what is trained, on what, and how."""
+
+    experiment: Literal["prediction", "catching"] = "prediction"
+    """Which experiment of the paper."""
+    world: str = "ballistic"
+    """Which world the sequences come from."""
+    seed: int = 0
+    """Seeds the data, the model's initialisation and the training order."""
+    preset: str = ""
+    """The preset this config was resolved from (a name or a path)."""
+    data: DataConfig = field(default_factory=DataConfig)
+    """The sequences."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """The training loop."""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """The world model."""
+    extra: dict = field(default_factory=dict)
+    """Experiment-specific settings (checked by the experiment)."""
+
+    @property
+    def blind_steps(self) -> int:
+        return self.data.seq_len - self.data.n_observed
+
+
+SECTION_CLASSES = {"data": DataConfig, "train": TrainConfig, "model": ModelConfig}
+
+
+# ---------------------------------------------------------------------------
+# Type checking of one value against a dataclass field.
+
+def _describe(value) -> str:
+    return f"{type(value).__name__} {value!r}"
+
+
+def _check_value(key: str, value, hint, source: str):
+    """The value converted to the field's type, or an NfwmError naming the key."""
+    where = f"{source}: " if source else ""
+    if typing.get_origin(hint) is Literal:
+        choices = typing.get_args(hint)
+        if not isinstance(value, str) or value not in choices:
+            raise NfwmError(f"{where}{key} must be one of {', '.join(map(repr, choices))}, got {_describe(value)}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise NfwmError(f"{where}{key} must be an integer, got {_describe(value)}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise NfwmError(f"{where}{key} must be a number, got {_describe(value)}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise NfwmError(f"{where}{key} must be a string, got {_describe(value)}")
+        return value
+    if hint is dict:
+        if not isinstance(value, dict):
+            raise NfwmError(f"{where}{key} must be a table, got {_describe(value)}")
+        return copy.deepcopy(value)
+    raise TypeError(f"unsupported config field type {hint!r} for {key}")
+
+
+def _unknown(key: str, allowed, source: str) -> NfwmError:
+    where = f"{source}: " if source else ""
+    return NfwmError(f"{where}unknown key {key!r} (allowed: {', '.join(sorted(allowed))})")
+
+
+def _check_section(name: str, table, source: str, allow_name: bool) -> dict:
+    """Check one section table (data, train, model, extra) of a layer; returns a checked copy."""
+    if not isinstance(table, dict):
+        raise NfwmError(f"{source}: {name} must be a table, got {_describe(table)}")
+    if name == "extra":
+        return copy.deepcopy(table)
+    cls = SECTION_CLASSES[name]
+    hints = typing.get_type_hints(cls)
+    allowed = [f.name for f in dataclasses.fields(cls)]
+    if name == "model" and not allow_name:
+        # The model name is the `model` argument of resolve, not a layer setting.
+        allowed = ["kwargs"]
+    out = {}
+    for key, value in table.items():
+        if key not in allowed:
+            raise _unknown(f"{name}.{key}", [f"{name}.{a}" for a in allowed], source)
+        out[key] = _check_value(f"{name}.{key}", value, hints[key], source)
+    return out
+
+
+def _check_layer(layer: dict, source: str) -> dict:
+    """Check a preset table or override layer holding only sections."""
+    out = {}
+    for key, value in layer.items():
+        if key not in SECTIONS:
+            raise _unknown(key, SECTIONS, source)
+        out[key] = _check_section(key, value, source, allow_name=False)
+    return out
+
+
+def _merge(base: dict, top: dict) -> dict:
+    """Recursive dict merge: tables merge key by key, anything else is replaced."""
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+# ---------------------------------------------------------------------------
+# Construction and validation.
+
+def _check_min(key: str, value: int, minimum: int = 1) -> None:
+    if value < minimum:
+        raise NfwmError(f"{key}={value} is out of range: must be an integer >= {minimum}")
+
+
+def validate(cfg: RunConfig) -> RunConfig:
+    """Range checks across fields; returns cfg. Types are checked when the config is built."""
+    d, t = cfg.data, cfg.train
+    if not cfg.world or not re.fullmatch(r"[A-Za-z0-9_\-]+", cfg.world):
+        raise NfwmError(f"world={cfg.world!r} is invalid: must be a non-empty name of letters, digits, _ or -")
+    if not cfg.model.name or not re.fullmatch(r"[A-Za-z0-9_\-]+", cfg.model.name):
+        raise NfwmError(f"model.name={cfg.model.name!r} is invalid: must be a non-empty name of letters, digits, _ or -")
+    _check_min("seed", cfg.seed, 0)
+    _check_min("data.n_train", d.n_train)
+    _check_min("data.n_test", d.n_test)
+    _check_min("data.seq_len", d.seq_len, 2)
+    _check_min("data.n_observed", d.n_observed)
+    if d.n_observed >= d.seq_len:
+        raise NfwmError(f"data.n_observed={d.n_observed} is out of range: must be < data.seq_len ({d.seq_len}) so some steps are blind")
+    _check_min("train.steps", t.steps)
+    _check_min("train.batch_size", t.batch_size)
+    if t.batch_size > d.n_train:
+        raise NfwmError(f"train.batch_size={t.batch_size} is out of range: must be <= data.n_train ({d.n_train})")
+    if not (math.isfinite(t.lr) and t.lr > 0):
+        raise NfwmError(f"train.lr={t.lr} is out of range: must be a finite number > 0")
+    _check_min("train.warmup_steps", t.warmup_steps, 0)
+    if t.warmup_steps > t.steps:
+        raise NfwmError(f"train.warmup_steps={t.warmup_steps} is out of range: must be <= train.steps ({t.steps})")
+    if not (math.isfinite(t.grad_clip) and t.grad_clip >= 0):
+        raise NfwmError(f"train.grad_clip={t.grad_clip} is out of range: must be a finite number >= 0 (0 = off)")
+    _check_min("train.horizon_start", t.horizon_start)
+    _check_min("train.horizon_ramp_steps", t.horizon_ramp_steps, 0)
+    if t.horizon_ramp_steps > 0 and t.horizon_start > cfg.blind_steps:
+        raise NfwmError(f"train.horizon_start={t.horizon_start} is out of range: must be <= the blind steps "
+                        f"(data.seq_len - data.n_observed = {cfg.blind_steps})")
+    _check_min("train.checkpoint_every", t.checkpoint_every, 0)
+    _check_min("train.log_every", t.log_every)
+    _check_min("train.eval_every", t.eval_every, 0)
+    _check_min("train.threads", t.threads, 0)
+    return cfg
+
+
+def from_dict(d: dict, source: str = "config") -> RunConfig:
+    """A validated RunConfig from a nested dict (as `to_toml` writes it); missing keys take defaults."""
+    if not isinstance(d, dict):
+        raise NfwmError(f"{source}: a config must be a table, got {_describe(d)}")
+    top_hints = typing.get_type_hints(RunConfig)
+    top_allowed = [f.name for f in dataclasses.fields(RunConfig)]
+    kwargs = {}
+    for key, value in d.items():
+        if key not in top_allowed:
+            raise _unknown(key, top_allowed, source)
+        if key in SECTION_CLASSES:
+            kwargs[key] = SECTION_CLASSES[key](**_check_section(key, value, source, allow_name=True))
+        else:
+            kwargs[key] = _check_value(key, value, top_hints[key], source)
+    return validate(RunConfig(**kwargs))
+
+
+def to_dict(cfg: RunConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+# ---------------------------------------------------------------------------
+# Presets and overrides.
+
+def shipped_presets() -> list[str]:
+    """Names of the presets shipped with the package."""
+    folder = resources.files("nfwm") / "configs"
+    if not folder.is_dir():
+        return []
+    return sorted(p.name[: -len(".toml")] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def load_preset(name_or_path: str | Path) -> dict:
+    """A preset as a dict: a bare name (`quick`) is a shipped preset, anything else a file path."""
+    text = str(name_or_path)
+    is_name = re.fullmatch(r"[A-Za-z0-9_\-]+", text) is not None
+    try:
+        if is_name:
+            data = (resources.files("nfwm") / "configs" / f"{text}.toml").read_bytes()
+        else:
+            data = Path(text).read_bytes()
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        what = "no shipped preset" if is_name else "no preset file"
+        raise NfwmError(f"{what} {text!r}: use one of {', '.join(shipped_presets())} or the path of a .toml file") from None
+    try:
+        return tomllib.loads(data.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise NfwmError(f"preset {text!r} is not valid TOML: {exc}") from None
+
+
+def _check_preset(preset: dict, name: str) -> None:
+    """Check the structure of every table of a preset, selected or not, so typos fail early."""
+    for key, value in preset.items():
+        if key not in EXPERIMENTS + PRESET_TOP_KEYS:
+            raise _unknown(key, EXPERIMENTS + PRESET_TOP_KEYS, f"preset {name}")
+        if key == "description":
+            continue
+        if not isinstance(value, dict):
+            raise NfwmError(f"preset {name}: [{key}] must be a table, got {_describe(value)}")
+        if key != "sweep":  # the sweep checks its own table
+            _check_named_table(value, key, name, depth=0)
+
+
+def _check_named_table(table: dict, path: str, name: str, depth: int) -> None:
+    """An experiment table (depth 0) holds sections and world or model tables (depth 1),
+    and a world table holds sections and model tables (depth 2), which hold only sections."""
+    _check_layer({k: v for k, v in table.items() if k in SECTIONS}, f"preset {name} [{path}]")
+    allowed = list(SECTIONS) + [["<world>", "<model>"], ["<model>"], []][depth]
+    for key, value in table.items():
+        if key in SECTIONS:
+            continue
+        if depth == 2 or not isinstance(value, dict):
+            raise _unknown(f"{path}.{key}", [f"{path}.{a}" for a in allowed], f"preset {name}")
+        _check_named_table(value, f"{path}.{key}", name, depth + 1)
+
+
+def parse_override(text: str) -> dict:
+    """`a.b.c=value` as a nested dict {a: {b: {c: value}}}; the value is a TOML literal or a bare word."""
+    key, sep, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not sep or not key or not raw:
+        raise NfwmError(f"override {text!r} must look like key=value (e.g. train.lr=1e-3)")
+    parts = key.split(".")
+    if not all(re.fullmatch(r"[A-Za-z0-9_\-]+", p) for p in parts):
+        raise NfwmError(f"override {text!r}: the key must be dotted names of letters, digits, _ or - (e.g. train.lr)")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        if re.search(r"[\s\"'\[\]{}=,]", raw):
+            raise NfwmError(f"override {text!r}: {raw!r} is not a TOML value; quote strings (key=\"text\")") from None
+        value = raw  # a bare word, e.g. train.device=cuda
+    for part in reversed(parts):
+        value = {part: value}
+    return value
+
+
+def resolve(preset: str | Path | dict, experiment: str, world: str, model: str, seed: int = 0,
+            overrides: typing.Sequence[str] = ()) -> RunConfig:
+    """The RunConfig of one run: defaults <- preset layers <- overrides (see the module docstring)."""
+    if experiment not in EXPERIMENTS:
+        raise NfwmError(f"unknown experiment {experiment!r} (allowed: {', '.join(EXPERIMENTS)})")
+    for what, value in (("world", world), ("model", model)):
+        if not isinstance(value, str) or value in SECTIONS or not re.fullmatch(r"[A-Za-z0-9_\-]+", value):
+            raise NfwmError(f"{what}={value!r} is invalid: must be a name of letters, digits, _ or - other than {', '.join(SECTIONS)}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise NfwmError(f"seed={seed!r} is invalid: must be an integer >= 0")
+    if isinstance(preset, dict):
+        name, table = "<dict>", preset
+    else:
+        name, table = str(preset), load_preset(preset)
+    _check_preset(table, name)
+    if experiment not in table:
+        raise NfwmError(f"preset {name} has no [{experiment}] table: add one, or use a preset that has it")
+
+    exp = table[experiment]
+    world_table, model_table = exp.get(world, {}), exp.get(model, {})
+    layers = [
+        (exp, f"[{experiment}]"),
+        (world_table, f"[{experiment}.{world}]"),
+        (model_table, f"[{experiment}.{model}]"),
+        (world_table.get(model, {}), f"[{experiment}.{world}.{model}]"),
+    ]
+    merged: dict = {}
+    for layer, where in layers:
+        sections = {k: v for k, v in layer.items() if k in SECTIONS}
+        merged = _merge(merged, _check_layer(sections, f"preset {name} {where}"))
+    for text in overrides:
+        layer = parse_override(text)
+        root, value = next(iter(layer.items()))
+        if root in ("experiment", "world", "seed", "preset") or (root == "model" and (not isinstance(value, dict) or "name" in value)):
+            raise NfwmError(f"override {text!r}: the experiment, world, model and seed are chosen by their own "
+                            f"arguments, not by overrides (overrides set data.*, train.*, model.kwargs.*, extra.*)")
+        merged = _merge(merged, _check_layer(layer, f"override {text!r}"))
+
+    merged["model"] = {"name": model, **merged.get("model", {})}
+    merged.update(experiment=experiment, world=world, seed=seed, preset=name)
+    return from_dict(merged, source=f"preset {name}")
+
+
+# ---------------------------------------------------------------------------
+# TOML output, hashing and files.
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_\-]+")
+
+
+_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
+
+
+def _toml_string(text: str) -> str:
+    """A TOML basic string: quote, backslash and control characters escaped, the rest verbatim."""
+    return '"' + "".join(_ESCAPES.get(ch) or (f"\\u{ord(ch):04X}" if ord(ch) < 0x20 or ord(ch) == 0x7F else ch)
+                         for ch in text) + '"'
+
+
+def _toml_key(key: str) -> str:
+    return key if _BARE_KEY.fullmatch(key) else _toml_string(key)
+
+
+def _toml_value(value, key: str) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)  # shortest round-tripping form; always has '.', 'e' or is inf/nan
+    if isinstance(value, str):
+        return _toml_string(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v, key) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{_toml_key(str(k))} = {_toml_value(v, key)}" for k, v in value.items()) + "}"
+    raise NfwmError(f"config value {key}={value!r} cannot be written as TOML ({type(value).__name__})")
+
+
+def _toml_table(path: list[str], table: dict, out: list[str]) -> None:
+    scalars = {k: v for k, v in table.items() if not isinstance(v, dict)}
+    tables = {k: v for k, v in table.items() if isinstance(v, dict)}
+    if path:
+        out.append("")
+        out.append("[" + ".".join(_toml_key(p) for p in path) + "]")
+    for k, v in scalars.items():
+        out.append(f"{_toml_key(str(k))} = {_toml_value(v, '.'.join(path + [str(k)]))}")
+    for k, v in tables.items():
+        _toml_table(path + [str(k)], v, out)
+
+
+def to_toml(cfg: RunConfig | dict) -> str:
+    """The config as TOML text; `from_dict(tomllib.loads(text))` gives it back."""
+    d = to_dict(cfg) if isinstance(cfg, RunConfig) else cfg
+    out: list[str] = []
+    _toml_table([], d, out)
+    return "\n".join(out).lstrip("\n") + "\n"
+
+
+def config_hash(cfg: RunConfig) -> str:
+    """A fingerprint of the settings that determine the trained weights.
+
+    Leaves out the preset's name and the execution settings (device, threads, logging,
+    evaluation and checkpoint cadence), so a run can resume on another machine.
+    """
+    d = to_dict(cfg)
+    for section, keys in NOT_HASHED.items():
+        if keys is None:
+            d.pop(section, None)
+        else:
+            for k in keys:
+                d[section].pop(k, None)
+    text = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def diff_keys(a: RunConfig | dict, b: RunConfig | dict, hashed_only: bool = True) -> list[str]:
+    """Full keys (train.lr, model.kwargs.channels) whose values differ between two configs."""
+    fa, fb = (_flatten(to_dict(c) if isinstance(c, RunConfig) else c) for c in (a, b))
+    keys = sorted(k for k in set(fa) | set(fb) if fa.get(k, None) != fb.get(k, None))
+    if hashed_only:
+        skip = {"preset"} | {f"train.{k}" for k in NOT_HASHED["train"]}
+        keys = [k for k in keys if k not in skip]
+    return keys
+
+
+def save_config(cfg: RunConfig, path: str | Path) -> None:
+    atomic_write_text(path, to_toml(cfg))
+
+
+def load_config(path: str | Path) -> RunConfig:
+    """A RunConfig from a TOML file written by `save_config`."""
+    try:
+        d = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise NfwmError(f"no config file {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise NfwmError(f"config file {path} is not valid TOML: {exc}") from None
+    return from_dict(d, source=str(path))
+
+
+def run_path(cfg: RunConfig, root: str | Path = "runs") -> Path:
+    """The run directory of the design: <root>/<experiment>/<world>/<model>/seed<k>."""
+    return Path(root) / cfg.experiment / cfg.world / cfg.model.name / f"seed{cfg.seed}"

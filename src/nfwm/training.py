@@ -1,0 +1,434 @@
+"""The one training loop: every world model, every stage, checkpoints and exact resume.
+
+`fit` trains any model with the small staged interface of `nfwm.models`:
+
+    model.stages()                   -> ["field"] or ["vae", "lstm"]
+    model.stage_parameters(stage)    -> the parameters that stage trains
+    model.stage_loss(stage, frames (B, T, 1, H, W), motors (B, T, M) or None, n_observed)
+                                     -> (scalar loss, {name: float})
+    model.hparams                    -> the constructor kwargs
+
+Each stage runs `train.steps` Adam steps over its own parameters (the others are
+frozen), on minibatches drawn by a generator seeded from the run's seed and the
+stage name, with linear warmup then a constant or cosine learning rate, gradient
+clipping, and a blind-horizon curriculum that truncates each batch to
+n_observed + horizon frames.
+
+A run directory holds `checkpoint.pt` (see `nfwm.checkpoint`), `metrics.jsonl`
+(one line every log_every steps) and `config.toml`. Calling `fit` again on the
+same directory resumes from the checkpoint and, on the CPU, ends with weights
+bit-identical to an uninterrupted run; a finished run returns at once.
+
+Signals: SIGTERM and SIGUSR2 (a scheduler's preemption notice) and SIGINT (Ctrl-C)
+let the current step finish, write a checkpoint and raise `TrainingInterrupted`
+carrying the exit status: 143 for SIGTERM/SIGUSR2 (rerun to resume: requeue-able),
+130 for SIGINT. A second Ctrl-C stops at once.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import random
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import checkpoint
+from .config import RunConfig, TrainConfig, config_hash, from_dict, save_config, to_dict
+from .io import NfwmError, append_jsonl, atomic_write_jsonl, file_lock, read_jsonl
+
+METRICS = "metrics.jsonl"
+CONFIG = "config.toml"
+LOCK = ".train.lock"
+EXIT_REQUEUE = 143  # 128 + SIGTERM: the run stopped cleanly and can be requeued
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
+SIGNAL_EXIT = {signal.SIGINT: EXIT_INTERRUPTED, signal.SIGTERM: EXIT_REQUEUE, signal.SIGUSR2: EXIT_REQUEUE}
+
+EvalFn = Callable[[torch.nn.Module], dict]
+
+
+class TrainingInterrupted(Exception):
+    """A signal stopped training after a checkpoint; `exit_code` is the status to exit with."""
+
+    def __init__(self, signum: int, checkpoint_path: Path, stage: str, step: int):
+        self.signum = signum
+        self.exit_code = SIGNAL_EXIT[signum]
+        self.checkpoint_path = checkpoint_path
+        self.stage = stage
+        self.step = step
+        name = signal.Signals(signum).name
+        super().__init__(f"{name}: training stopped at stage {stage!r} step {step}, checkpoint {checkpoint_path}; "
+                         f"rerun the same command to resume")
+
+
+# ---------------------------------------------------------------------------
+# Small pure pieces: device, seeds, schedules, the minibatch order.
+
+def resolve_device(name: str) -> torch.device:
+    """"auto" -> CUDA when available, else the CPU; "cuda" without CUDA is an error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise NfwmError("train.device=\"cuda\" but torch sees no CUDA device: use train.device=auto or cpu")
+        return torch.device("cuda")
+    if name == "cpu":
+        return torch.device("cpu")
+    raise NfwmError(f"train.device={name!r} is invalid: must be one of 'auto', 'cpu', 'cuda'")
+
+
+def derive_seed(seed: int, *tags: str) -> int:
+    """A 63-bit seed for one purpose (`tags`) of a run, independent across purposes."""
+    text = ":".join([str(seed), *tags]).encode("utf-8")
+    return int.from_bytes(hashlib.sha256(text).digest()[:8], "little") >> 1
+
+
+def lr_at(step: int, t: TrainConfig) -> float:
+    """Learning rate of the 0-based `step` of a stage: linear warmup, then constant or half cosine."""
+    if step < t.warmup_steps:
+        return t.lr * (step + 1) / t.warmup_steps
+    if t.lr_schedule == "constant":
+        return t.lr
+    progress = (step - t.warmup_steps) / max(1, t.steps - t.warmup_steps)  # in [0, 1)
+    return t.lr * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def horizon_at(step: int, cfg: RunConfig) -> int:
+    """Blind steps trained on at the 0-based `step` of a stage (integer linear ramp)."""
+    full, t = cfg.blind_steps, cfg.train
+    if t.horizon_ramp_steps == 0:
+        return full
+    start = min(t.horizon_start, full)
+    return start + (full - start) * min(step, t.horizon_ramp_steps) // t.horizon_ramp_steps
+
+
+class BatchSampler:
+    """Epochs of shuffled sequence indices, cut into full minibatches (the remainder is dropped)."""
+
+    def __init__(self, n: int, batch_size: int, seed: int):
+        self.n, self.batch_size = n, batch_size
+        self.generator = torch.Generator().manual_seed(seed)
+        self.perm = torch.randperm(n, generator=self.generator)  # (N,)
+        self.pos = 0
+
+    def next(self) -> torch.Tensor:
+        if self.pos + self.batch_size > self.n:
+            self.perm = torch.randperm(self.n, generator=self.generator)
+            self.pos = 0
+        idx = self.perm[self.pos: self.pos + self.batch_size]  # (B,)
+        self.pos += self.batch_size
+        return idx
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state(), "perm": self.perm.clone(), "pos": self.pos}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+        self.perm, self.pos = state["perm"].clone(), int(state["pos"])
+
+
+# ---------------------------------------------------------------------------
+# Global RNG states (dropout, VAE sampling) travel with the checkpoint.
+
+def _rng_state() -> dict:
+    np_state = np.random.get_state(legacy=False)
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else None,
+        "numpy": {"key": np_state["state"]["key"].tolist(), "pos": int(np_state["state"]["pos"]),
+                  "has_gauss": int(np_state["has_gauss"]), "gauss": float(np_state["gauss"])},
+        "python": random.getstate(),
+    }
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] is not None and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", np.array(n["key"], dtype=np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    random.setstate(state["python"])
+
+
+def _seed_everything(seed: int) -> None:
+    s = derive_seed(seed, "train")
+    torch.manual_seed(s)
+    np.random.seed(s % 2**32)
+    random.seed(s)
+
+
+# ---------------------------------------------------------------------------
+# Signals.
+
+class _SignalGuard:
+    """Record SIGINT / SIGTERM / SIGUSR2 for the loop to act on after the current step."""
+
+    signals = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2)
+
+    def __enter__(self) -> "_SignalGuard":
+        self.pending: Optional[int] = None
+        self.previous = {}
+        # Handlers can only be installed from the main thread; elsewhere signals keep their defaults.
+        if threading.current_thread() is threading.main_thread():
+            for s in self.signals:
+                self.previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.pending == signal.SIGINT and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # a second Ctrl-C: the user does not want to wait for the step
+        if self.pending is None:
+            self.pending = signum
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self.previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+
+
+# ---------------------------------------------------------------------------
+# The loop.
+
+def _training_arrays(train_data, cfg: RunConfig):
+    frames = getattr(train_data, "frames", None)
+    motors = getattr(train_data, "motors", None)
+    if not isinstance(frames, torch.Tensor) or frames.ndim != 5 or not frames.is_floating_point():
+        raise NfwmError(f"train_data.frames must be a float tensor (N, T, C, H, W), got "
+                        f"{getattr(frames, 'shape', type(frames).__name__)}")
+    N, T = frames.shape[:2]
+    if T < cfg.data.seq_len:
+        raise NfwmError(f"train_data has {T} frames per sequence but data.seq_len={cfg.data.seq_len}: regenerate the data")
+    if N < cfg.train.batch_size:
+        raise NfwmError(f"train_data has {N} sequences, fewer than train.batch_size={cfg.train.batch_size}")
+    if motors is not None and (not isinstance(motors, torch.Tensor) or motors.ndim != 3 or motors.shape[:2] != (N, T)):
+        raise NfwmError(f"train_data.motors must be None or a tensor ({N}, {T}, M), got {getattr(motors, 'shape', motors)}")
+    frames = frames[:, : cfg.data.seq_len]  # (N, T, C, H, W)
+    motors = None if motors is None else motors[:, : cfg.data.seq_len]  # (N, T, M)
+    return frames, motors
+
+
+class _Accum:
+    """Running sums for the averages of the next metrics line."""
+
+    def __init__(self, state: Optional[dict] = None):
+        self.sums: dict = dict(state["sums"]) if state else {}
+        self.count: int = state["count"] if state else 0
+
+    def add(self, values: dict) -> None:
+        for k, v in values.items():
+            self.sums[k] = self.sums.get(k, 0.0) + v
+        self.count += 1
+
+    def means(self) -> dict:
+        return {k: v / max(1, self.count) for k, v in self.sums.items()}
+
+    def state(self) -> dict:
+        return {"sums": dict(self.sums), "count": self.count}
+
+
+def _as_float_logs(logs: dict, where: str) -> dict:
+    try:
+        return {str(k): float(v) for k, v in (logs or {}).items()}
+    except (TypeError, ValueError):
+        raise NfwmError(f"{where}: the logs of stage_loss must map names to numbers, got {logs!r}") from None
+
+
+def _truncate_metrics(path: Path, stage_index: int, step: int) -> None:
+    """Keep the lines up to the checkpoint: the steps after it are trained (and logged) again."""
+    if not path.exists():
+        return
+    keep = [r for r in read_jsonl(path)
+            if isinstance(r.get("stage_index"), int) and isinstance(r.get("step"), int)
+            and (r["stage_index"], r["step"]) <= (stage_index, step)]
+    atomic_write_jsonl(path, keep)
+
+
+def _evaluate(eval_fn: EvalFn, model: torch.nn.Module, device: torch.device) -> dict:
+    """Run eval_fn without touching the training RNG streams or the model's train mode."""
+    devices = [device.index or 0] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices), torch.no_grad():
+        state = (np.random.get_state(), random.getstate())
+        try:
+            out = eval_fn(model)
+        finally:
+            np.random.set_state(state[0])
+            random.setstate(state[1])
+            model.train()
+    if not isinstance(out, dict):
+        raise NfwmError(f"eval_fn must return a dict of numbers, got {type(out).__name__}")
+    return {str(k): (float(v) if isinstance(v, (int, float, torch.Tensor, np.floating, np.integer)) else v)
+            for k, v in out.items()}
+
+
+def _plain_hparams(hparams) -> dict:
+    """The model's hparams, checked to be plain values a checkpoint can record and compare."""
+    def check(value, key):
+        if isinstance(value, dict):
+            for k, v in value.items():
+                check(v, f"{key}.{k}")
+        elif isinstance(value, (list, tuple)):
+            for i, v in enumerate(value):
+                check(v, f"{key}[{i}]")
+        elif value is not None and not isinstance(value, (bool, int, float, str)):
+            raise NfwmError(f"model.hparams{key} is a {type(value).__name__}: hparams must hold only numbers, strings, "
+                            f"booleans, None, lists and dicts")
+    if not isinstance(hparams, dict):
+        raise NfwmError(f"model.hparams must be a dict of the constructor's keyword arguments, got {type(hparams).__name__}")
+    check(hparams, "")
+    return dict(hparams)
+
+
+def fit(model: torch.nn.Module, cfg: RunConfig, run_dir: str | Path, train_data,
+        eval_fn: Optional[EvalFn] = None, progress: bool = True) -> dict:
+    """Train every stage of `model` (resuming from run_dir/checkpoint.pt); returns the final logs.
+
+    Returns {"stages": {stage: {"final_loss", "steps", "wall_s", "eval"}}, "wall_s", "resumed",
+    "complete": True, "eval": the last evaluation or None}.
+    """
+    cfg = from_dict(to_dict(cfg), source="the config passed to fit")  # types and ranges, for hand-built configs
+    t = cfg.train
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if t.threads > 0:
+        torch.set_num_threads(t.threads)
+    device = resolve_device(t.device)
+    frames, motors = _training_arrays(train_data, cfg)
+    stages = list(model.stages())
+    if not stages or len(set(stages)) != len(stages) or not all(isinstance(s, str) for s in stages):
+        raise NfwmError(f"model.stages() must be distinct stage names, got {stages!r}")
+    ckpt_path, metrics_path = run_dir / checkpoint.FILENAME, run_dir / METRICS
+    identity = dict(model_name=cfg.model.name, hparams=_plain_hparams(getattr(model, "hparams", {})), stages=stages)
+    cfg_dict, cfg_hash = to_dict(cfg), config_hash(cfg)
+
+    with file_lock(run_dir / LOCK) as taken:
+        if not taken:
+            raise NfwmError(f"another process is training in {run_dir}: wait for it, or use another run directory")
+        state = None
+        if ckpt_path.exists():
+            state = checkpoint.read(ckpt_path)
+            checkpoint.check_compatible(state, ckpt_path, config=cfg_dict, config_hash=cfg_hash, **identity)
+        model.to(device)
+        if state is not None:
+            model.load_state_dict(state["model_state"])
+            if state["complete"]:
+                return {**state["summary"], "resumed": True}
+            _set_rng_state(state["rng"])
+            _truncate_metrics(metrics_path, state["stage_index"], state["step"])
+        else:
+            _seed_everything(cfg.seed)
+            metrics_path.unlink(missing_ok=True)  # lines of a run killed before its first checkpoint
+        save_config(cfg, run_dir / CONFIG)
+        frames = frames.to(device)  # (N, T, C, H, W)
+        motors = None if motors is None else motors.to(device)  # (N, T, M)
+        with _SignalGuard() as guard:
+            summary = _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, progress,
+                             ckpt_path, metrics_path, identity, cfg_dict, cfg_hash)
+            if guard.pending is not None:  # arrived after the last step: the checkpoint is complete
+                raise TrainingInterrupted(guard.pending, ckpt_path, stages[-1], t.steps)
+    return {**summary, "resumed": state is not None}
+
+
+def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, progress,
+           ckpt_path, metrics_path, identity, cfg_dict, cfg_hash) -> dict:
+    t, n_obs = cfg.train, cfg.data.n_observed
+    summary = dict(state["summary"]) if state else {"stages": {}, "wall_s": 0.0, "complete": False, "eval": None}
+    wall = state["wall_s"] if state else 0.0
+    first, saved_at = 0, None  # saved_at: (stage, step) of the checkpoint on disk
+    if state is not None:
+        first = state["stage_index"] + (1 if state["step"] >= t.steps else 0)
+        saved_at = (state["stage"], state["step"])
+    model.train()
+    for si in range(first, len(stages)):
+        stage = stages[si]
+        params = list(model.stage_parameters(stage))
+        ids = {id(p) for p in params}
+        if not params or not ids <= {id(p) for p in model.parameters()}:
+            raise NfwmError(f"model.stage_parameters({stage!r}) must be a non-empty list of the model's parameters")
+        opt = torch.optim.Adam(params, lr=t.lr)
+        sampler = BatchSampler(len(frames), t.batch_size, derive_seed(cfg.seed, "batches", stage))
+        step, accum, stage_wall, last_eval = 0, _Accum(), 0.0, None
+        if state is not None and state["stage_index"] == si:
+            opt.load_state_dict(state["optimizer_state"])
+            sampler.load_state_dict(state["sampler_state"])
+            step, accum, stage_wall = state["step"], _Accum(state["log_accum"]), state["stage_wall_s"]
+        # Freeze what this stage does not train: no gradients are computed for it at all.
+        flags = {p: p.requires_grad for p in model.parameters()}
+        for p in model.parameters():
+            p.requires_grad_(id(p) in ids)
+        bar = tqdm(total=t.steps, initial=step, desc=f"{cfg.model.name}/{stage} [{si + 1}/{len(stages)}]",
+                   disable=not progress, dynamic_ncols=True, mininterval=0.5, leave=True)
+        tic = time.perf_counter()
+        try:
+            while step < t.steps:
+                lr = lr_at(step, t)
+                for group in opt.param_groups:
+                    group["lr"] = lr
+                horizon = horizon_at(step, cfg)
+                idx = sampler.next()  # (B,)
+                x = frames[idx.to(device), : n_obs + horizon]  # (B, n_obs + horizon, C, H, W)
+                m = None if motors is None else motors[idx.to(device), : n_obs + horizon]  # (B, n_obs + horizon, M)
+                loss, logs = model.stage_loss(stage, x, m, n_obs)
+                if not isinstance(loss, torch.Tensor) or loss.ndim != 0:
+                    raise NfwmError(f"model.stage_loss({stage!r}) must return a scalar tensor loss")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(params, t.grad_clip if t.grad_clip > 0 else math.inf)
+                loss_v, norm_v = torch.stack([loss.detach().float(), grad_norm.detach().float().to(loss.device)]).tolist()
+                if not (math.isfinite(loss_v) and math.isfinite(norm_v)):
+                    what = f"loss is {loss_v}" if not math.isfinite(loss_v) else f"gradient norm is {norm_v}"
+                    kept = (f"the last good checkpoint {ckpt_path} (stage {saved_at[0]!r} step {saved_at[1]}) is kept"
+                            if saved_at is not None else "no checkpoint had been written yet")
+                    raise NfwmError(f"training diverged: the {what} at stage {stage!r} step {step + 1}; {kept}; "
+                                    f"lower train.lr (now {t.lr:g})"
+                                    f"{' or set train.grad_clip' if t.grad_clip == 0 else ''} and rerun")
+                opt.step()
+                step += 1
+                accum.add({"loss": loss_v, "grad_norm": norm_v, **_as_float_logs(logs, f"stage {stage!r}")})
+
+                eval_now = eval_fn is not None and ((t.eval_every > 0 and step % t.eval_every == 0) or step == t.steps)
+                if step % t.log_every == 0 or step == t.steps or eval_now:
+                    toc = time.perf_counter()
+                    wall, stage_wall, tic = wall + toc - tic, stage_wall + toc - tic, toc
+                    record = {"stage": stage, "stage_index": si, "step": step, **accum.means(), "lr": lr,
+                              "horizon": horizon, "wall_s": round(wall, 3), "time": round(time.time(), 3)}
+                    accum = _Accum()
+                    if eval_now:
+                        last_eval = record["eval"] = _evaluate(eval_fn, model, device)
+                    append_jsonl(metrics_path, record)
+                    bar.set_postfix(loss=f"{record['loss']:.3e}", h=horizon, refresh=False)
+                    summary["stages"][stage] = {"final_loss": record["loss"], "steps": step, "wall_s": stage_wall,
+                                                "eval": last_eval}
+                bar.update(1)
+
+                if step == t.steps or (t.checkpoint_every > 0 and step % t.checkpoint_every == 0) \
+                        or guard.pending is not None:
+                    toc = time.perf_counter()
+                    wall, stage_wall, tic = wall + toc - tic, stage_wall + toc - tic, toc
+                    complete = si == len(stages) - 1 and step == t.steps
+                    if step == t.steps:
+                        summary["stages"][stage]["wall_s"] = stage_wall
+                        summary.update(wall_s=wall, complete=complete, eval=last_eval or summary["eval"])
+                    checkpoint.save(ckpt_path, {
+                        **{k: v for k, v in identity.items() if k != "hparams"}, "model_hparams": identity["hparams"],
+                        "frame_shape": list(frames.shape[2:]), "motor_dim": 0 if motors is None else motors.shape[-1],
+                        "config": cfg_dict, "config_hash": cfg_hash,
+                        "stage_index": si, "stage": stage, "step": step, "complete": complete,
+                        "model_state": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                        "optimizer_state": opt.state_dict(), "sampler_state": sampler.state_dict(),
+                        "rng": _rng_state(), "log_accum": accum.state(),
+                        "wall_s": wall, "stage_wall_s": stage_wall, "summary": summary,
+                    })
+                    saved_at = (stage, step)
+                    if guard.pending is not None and not complete:
+                        raise TrainingInterrupted(guard.pending, ckpt_path, stage, step)
+        finally:
+            bar.close()
+            for p, flag in flags.items():
+                p.requires_grad_(flag)
+    return summary
