@@ -43,6 +43,38 @@ def cmd_preview(args) -> int:
     return 0
 
 
+def cmd_models(args) -> int:
+    from .models import MODELS, build_model, count_parameters
+
+    shapes = {"ballistic": ((1, 32, 32), 0), "puck": ((1, 32, 32), 0), "arm": ((1, 45, 120), 4)}
+    print(f"{'model':<14} {'world':<10} {'frame':<12} {'parameters':>10}")
+    for name in MODELS:
+        for world, (shape, motors) in shapes.items():
+            kwargs = {"channels": 32} if (name == "neural_field" and world == "arm") else {}
+            n = count_parameters(build_model(name, frame_shape=shape, motor_dim=motors, **kwargs))
+            print(f"{name:<14} {world:<10} {'x'.join(map(str, shape[1:])):<12} {n:>10,}")
+    return 0
+
+
+def cmd_train(args) -> int:
+    from .config import resolve
+    from .experiments import run_experiment
+    from .training import TrainingInterrupted
+
+    world = args.world or ("arm" if args.experiment == "catching" else "ballistic")
+    overrides = list(args.set)
+    if args.device:
+        overrides.append(f"train.device={args.device}")
+    cfg = resolve(args.preset, args.experiment, world, args.model, args.seed, overrides)
+    try:
+        run_dir = run_experiment(cfg, args.runs, progress=not args.no_progress)
+    except TrainingInterrupted as exc:
+        print(f"nfwm: {exc}", file=sys.stderr)
+        return exc.exit_code
+    print(f"finished {run_dir} (metrics in {run_dir / 'metrics.json'})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nfwm", description="Neural fields as world models.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -56,6 +88,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=int, default=4, help="pixel upscaling factor")
     p.add_argument("--fps", type=int, default=12)
     p.set_defaults(func=cmd_preview)
+
+    p = sub.add_parser("models", help="parameter counts of every world model")
+    p.set_defaults(func=cmd_models)
+
+    p = sub.add_parser("train", help="run or resume one run (experiment x world x model x seed)")
+    p.add_argument("--experiment", choices=("prediction", "catching"), default="prediction")
+    p.add_argument("--world", choices=WORLD_NAMES, default=None,
+                   help="prediction: ballistic or puck (default ballistic); catching: arm")
+    p.add_argument("--model", default="neural_field",
+                   help="neural_field, vae_lstm, conv_lstm (catching also: physics)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", default="quick", help="quick, paper, or the path of a TOML preset")
+    p.add_argument("--runs", default="runs", help="root directory of the run directories")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set train.lr=1e-3 (repeatable)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (logs still go to metrics.jsonl)")
+    p.set_defaults(func=cmd_train)
     return parser
 
 

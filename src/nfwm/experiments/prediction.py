@@ -1,0 +1,126 @@
+"""Experiment 1: blind prediction of ballistic and puck motion, and its failure modes.
+
+A world model observes the first `n_observed` (3) frames of each sequence and predicts
+the rest blind. One run = one world x one model x one seed:
+
+    train   `training.fit` on `data.n_train` sequences generated from the run's seed
+    test    a fixed set of `data.n_test` sequences from `data.TEST_SEED`, a seed no
+            training run uses, identical for every model and seed
+    measure blind-step MSE (overall and per blind step: the error over the horizon), the
+            trivial references (an empty frame; the last observed frame held still), and
+            the failure-mode analysis: the centroid of each predicted frame, its
+            displacement between consecutive blind steps (mean, median, 95th percentile,
+            max) and the teleport rate per frame and per sequence at 3.0 px
+
+Outputs in the run directory: `config.toml`, `world_model/` (checkpoint.pt and the
+training curve metrics.jsonl), `rollouts.npz` and, last, `metrics.json`.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .. import data as datasets
+from ..analysis import metrics
+from ..config import RunConfig, to_toml
+from ..io import atomic_savez, atomic_write_json, atomic_write_text
+from ..models import build_model, count_parameters
+from ..training import fit, resolve_device
+
+# The 7x7 kernel's reach: a displacement over half the kernel width in one step cannot be
+# propagated by local lateral connections (the paper's teleport threshold).
+TELEPORT_THRESHOLD_PX = 3.0
+# Sequences whose full predictions are stored in rollouts.npz for the figures.
+FIGURE_SEQUENCES = 16
+EVAL_BATCH = 64
+
+
+@torch.no_grad()
+def predict(model, frames: torch.Tensor, motors, n_observed: int, device, batch: int = EVAL_BATCH) -> torch.Tensor:
+    """Blind rollouts of a whole test set in batches: (N, T-1, 1, H, W) on the CPU."""
+    model.eval()
+    out = []
+    for i in range(0, len(frames), batch):
+        f = frames[i:i + batch].to(device)
+        m = None if motors is None else motors[i:i + batch].to(device)
+        out.append(model.rollout(f, m, n_observed).float().cpu())
+    model.train()
+    return torch.cat(out)
+
+
+def evaluate(preds: torch.Tensor, frames: torch.Tensor, n_observed: int) -> dict:
+    """Every Experiment 1 measure of blind predictions preds (N, T-1, 1, H, W) of frames (N, T, 1, H, W)."""
+    blind_pred = preds[:, n_observed - 1:].numpy()  # (N, T - n_observed, 1, H, W)
+    blind_true = frames[:, n_observed:].numpy()
+    per_step = metrics.mse_per_step(blind_pred, blind_true)
+    refs = metrics.trivial_references(frames.numpy(), n_observed)
+    disp = metrics.displacements(blind_pred)  # (N, T - n_observed - 1)
+    true_disp = metrics.displacements(blind_true)
+    return {
+        "blind_mse": float(np.mean(per_step)),
+        "mse_per_blind_step": [float(v) for v in per_step],
+        "references": {k: float(v) for k, v in refs.items()},
+        "beats_references": bool(np.mean(per_step) < min(refs.values())),
+        "failure_modes": metrics.failure_modes(disp, threshold_px=TELEPORT_THRESHOLD_PX),
+        "true_motion": metrics.failure_modes(true_disp, threshold_px=TELEPORT_THRESHOLD_PX),
+    }
+
+
+def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config_text = to_toml(cfg)
+    print(f"# run {run_dir}\n{config_text}", flush=True)
+    atomic_write_text(run_dir / "config.toml", config_text)
+    device = resolve_device(cfg.train.device)
+    t0 = time.perf_counter()
+
+    world, train = datasets.dataset(cfg.world, cfg.data.n_train, cfg.data.seq_len, cfg.seed, cfg.data.world)
+    _, test = datasets.dataset(cfg.world, cfg.data.n_test, cfg.data.seq_len, datasets.TEST_SEED, cfg.data.world)
+    t_data = time.perf_counter() - t0
+
+    torch.manual_seed(cfg.seed)  # the model's initialisation
+    model = build_model(cfg.model.name, frame_shape=world.frame_shape, motor_dim=world.action_dim,
+                        **cfg.model.kwargs).to(device)
+    n_obs = cfg.data.n_observed
+    # The training curve's evaluation: blind MSE on the first test sequences.
+    probe = test[: min(64, cfg.data.n_test)]
+
+    def eval_fn(m) -> dict:
+        p = predict(m, probe.frames, probe.motors, n_obs, device)
+        return {"test_blind_mse": float(((p[:, n_obs - 1:] - probe.frames[:, n_obs:]) ** 2).mean())}
+
+    train_logs = fit(model, cfg, run_dir / "world_model", train, eval_fn=eval_fn, progress=progress)
+    t_train = time.perf_counter() - t0 - t_data
+
+    t1 = time.perf_counter()
+    preds = predict(model, test.frames, test.motors, n_obs, device)
+    result = evaluate(preds, test.frames, n_obs)
+    blind_pred = preds[:, n_obs - 1:]
+    k = min(FIGURE_SEQUENCES, len(preds))
+    atomic_savez(
+        run_dir / "rollouts.npz",
+        frames=test.frames[:k, :, 0].numpy(),  # (k, T, H, W) truth
+        preds=preds[:k, :, 0].numpy(),  # (k, T-1, H, W); preds[:, t] predicts frames[:, t+1]
+        positions=test.positions[:k, :, 0].numpy(),  # (k, T, 2) true object centre
+        pred_centroids=metrics.centroids(blind_pred[:, :, 0].numpy()),  # (N, T - n_obs, 2)
+        true_centroids=metrics.centroids(test.frames[:, n_obs:, 0].numpy()),
+        displacements=metrics.displacements(blind_pred.numpy()),  # (N, T - n_obs - 1)
+        n_observed=np.int64(n_obs),
+    )
+    t_eval = time.perf_counter() - t1
+    out = {
+        "experiment": cfg.experiment, "world": cfg.world, "model": cfg.model.name, "seed": cfg.seed,
+        "preset": cfg.preset, "n_params": count_parameters(model), "n_test": int(len(test.frames)),
+        "n_observed": n_obs, "seq_len": cfg.data.seq_len,
+        **result,
+        "train": train_logs,
+        "wall_time_s": {"data": t_data, "train": t_train, "eval": t_eval},
+        "device": str(device),
+    }
+    atomic_write_json(run_dir / "metrics.json", out)
+    return out
