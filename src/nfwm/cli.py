@@ -106,7 +106,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None)
     p.add_argument("--no-progress", action="store_true", help="no progress bar (logs still go to metrics.jsonl)")
     p.set_defaults(func=cmd_train)
+
+    # The remaining commands live beside what they run; each module gives its arguments.
+    for name, module, help_text in (
+        ("report", "nfwm.analysis.report", "results.json, results_macros.tex, report.md and figures from a runs directory"),
+        ("reproduce", "nfwm.sweep", "run every experiment x model x seed of a preset, then the report"),
+        ("animate", "nfwm.animate", "the field's channels, prediction and truth over a rollout, as GIF or MP4"),
+    ):
+        p = sub.add_parser(name, help=help_text)
+        p.set_defaults(func=_lazy_main(module))
+        _lazy_arguments(module, p)
     return parser
+
+
+def _lazy_arguments(module: str, parser) -> None:
+    import importlib
+
+    importlib.import_module(module).add_arguments(parser)
+
+
+def _lazy_main(module: str):
+    def run(args):
+        import importlib
+
+        return importlib.import_module(module).main(args)
+
+    return run
 
 
 def main(argv: list[str] | None = None) -> int:
