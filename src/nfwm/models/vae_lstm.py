@@ -1,0 +1,233 @@
+"""The VAE-LSTM baseline (Ha and Schmidhuber style): a latent-vector world model.
+
+    encoder:  frame (1, H, W) -> three 4x4 stride-2 convs (32, 64, 144 maps) -> dense -> mu, log var (32)
+    LSTM:     [z_t, m_t] -> hidden (240) -> z^_{t+1} = z_t + dense(hidden)
+    decoder:  z (32) -> dense -> three 4x4 stride-2 transposed convs -> sigmoid frame (1, H, W)
+
+Trained in two stages, as in the paper: first the VAE on single frames, then the
+LSTM on the frozen VAE. While the model observes (t < n_observed) the LSTM reads
+the encoder's mean latent of the true frame; once blind it reads its own
+previous prediction, so a blind rollout never touches a frame.
+
+The dense layers between the flattened conv features and the latent are where
+most parameters sit (about 850K at 32 x 32, 1.7M at 45 x 120): the contrast the
+paper draws with the neural field's 13K-50K.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call
+from torch.nn import functional as F
+
+from .base import WorldModel, blind_mse
+
+CONV_CHANNELS = (32, 64, 144)
+
+
+def _conv_out(size: int) -> int:
+    """Side after one 4x4, stride-2, padding-1 conv."""
+    return (size + 2 - 4) // 2 + 1
+
+
+class Encoder(nn.Module):
+    def __init__(self, frame_shape: tuple[int, int, int], latent_dim: int):
+        super().__init__()
+        layers, c_in = [], frame_shape[0]
+        for c in CONV_CHANNELS:
+            layers += [nn.Conv2d(c_in, c, 4, stride=2, padding=1), nn.ReLU()]
+            c_in = c
+        self.convs = nn.Sequential(*layers)
+        self.sizes = [tuple(frame_shape[1:])]  # (H, W) before each conv, then the final one
+        for _ in CONV_CHANNELS:
+            h, w = self.sizes[-1]
+            self.sizes.append((_conv_out(h), _conv_out(w)))
+        h, w = self.sizes[-1]
+        if min(h, w) < 1:
+            raise ValueError(f"frames of shape {frame_shape} are too small for the VAE's 3 stride-2 convs (need H, W >= 8)")
+        self.flat = c_in * h * w
+        self.mu = nn.Linear(self.flat, latent_dim)
+        self.log_var = nn.Linear(self.flat, latent_dim)
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        f = self.convs(x).flatten(1)  # (N, flat)
+        return self.mu(f), self.log_var(f)  # (N, Z), (N, Z)
+
+
+class Decoder(nn.Module):
+    def __init__(self, encoder: Encoder, latent_dim: int):
+        super().__init__()
+        self.sizes = encoder.sizes
+        self.fc = nn.Linear(latent_dim, encoder.flat)
+        chans = list(CONV_CHANNELS[::-1]) + [1]  # 144 -> 64 -> 32 -> 1
+        self.deconvs = nn.ModuleList(nn.ConvTranspose2d(a, b, 4, stride=2, padding=1) for a, b in zip(chans, chans[1:]))
+
+    def forward(self, z: Tensor) -> Tensor:
+        h, w = self.sizes[-1]
+        x = F.relu(self.fc(z)).view(z.shape[0], CONV_CHANNELS[-1], h, w)  # (N, 144, h, w)
+        for i, deconv in enumerate(self.deconvs):
+            # output_size undoes the encoder's floor division exactly (45 -> 22 -> 11 -> 5 -> 11 -> 22 -> 45).
+            x = deconv(x, output_size=self.sizes[-2 - i])
+            x = F.relu(x) if i < len(self.deconvs) - 1 else torch.sigmoid(x)
+        return x  # (N, 1, H, W)
+
+
+class VAELSTM(WorldModel):
+    """Conv VAE to a `latent_dim` latent, an LSTM over latents (and motors), decoder back to frames."""
+
+    name = "vae_lstm"
+
+    def __init__(
+        self,
+        frame_shape: tuple[int, int, int] = (1, 32, 32),
+        motor_dim: int = 0,
+        latent_dim: int = 32,
+        hidden_dim: int = 240,
+        beta: float = 1.0,
+        latent_loss_weight: float = 1.0,
+        frame_loss_weight: float = 1.0,
+        vae_frames_per_sequence: int = 4,
+    ):
+        """
+        frame_shape: (1, H, W) of the frames (H, W >= 8).
+        motor_dim: M, motor commands fed to the LSTM beside the latent.
+        latent_dim: size of the VAE latent (32 in the paper).
+        hidden_dim: LSTM hidden size.
+        beta: stage "vae" loss = MSE per pixel + beta * KL(q(z|x) || N(0, I)) / (H W),
+            i.e. beta weighs KL nats per pixel against squared error per pixel.
+        latent_loss_weight: stage "lstm": weight of MSE(predicted latent, encoder mean of the true frame).
+        frame_loss_weight: stage "lstm": weight of the blind-step frame MSE through the frozen decoder
+            (0 skips decoding: the cheapest stage "lstm").
+        vae_frames_per_sequence: stage "vae" trains on this many frames drawn at random from each
+            sequence (0: every frame). Frames of one sequence are nearly alike, so a few per
+            sequence cost a fraction of the time for the same reconstruction.
+        """
+        super().__init__(frame_shape, motor_dim)
+        for name, v in (("latent_dim", latent_dim), ("hidden_dim", hidden_dim)):
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        for name, v in (("beta", beta), ("latent_loss_weight", latent_loss_weight), ("frame_loss_weight", frame_loss_weight)):
+            if not v >= 0:
+                raise ValueError(f"{name} must be >= 0, got {v!r}")
+        if not isinstance(vae_frames_per_sequence, int) or vae_frames_per_sequence < 0:
+            raise ValueError(f"vae_frames_per_sequence must be an integer >= 0, got {vae_frames_per_sequence!r}")
+        if latent_loss_weight == 0 and frame_loss_weight == 0:
+            raise ValueError("latent_loss_weight and frame_loss_weight cannot both be 0")
+        self.hparams = dict(frame_shape=self.frame_shape, motor_dim=motor_dim, latent_dim=latent_dim,
+                            hidden_dim=hidden_dim, beta=beta, latent_loss_weight=latent_loss_weight,
+                            frame_loss_weight=frame_loss_weight, vae_frames_per_sequence=vae_frames_per_sequence)
+        self.latent_dim, self.hidden_dim, self.beta = latent_dim, hidden_dim, float(beta)
+        self.latent_loss_weight, self.frame_loss_weight = float(latent_loss_weight), float(frame_loss_weight)
+        self.vae_frames_per_sequence = vae_frames_per_sequence
+        self.encoder = Encoder(self.frame_shape, latent_dim)
+        self.decoder = Decoder(self.encoder, latent_dim)
+        self.lstm = nn.LSTMCell(latent_dim + motor_dim, hidden_dim)
+        self.head = nn.Linear(hidden_dim, latent_dim)
+        # Start as "the latent stays put": the LSTM only has to learn the change.
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    # ---- VAE -------------------------------------------------------------------------
+    def encode(self, frames: Tensor) -> Tensor:
+        """Mean latent of frames (N, 1, H, W) -> (N, Z)."""
+        return self.encoder(frames)[0]
+
+    def decode(self, z: Tensor) -> Tensor:
+        """Frames (N, 1, H, W) from latents (N, Z)."""
+        return self.decoder(z)
+
+    def vae_loss(self, frames: Tensor) -> tuple[Tensor, dict]:
+        """Per-frame reconstruction MSE + beta * KL / (H W) over frames (N, 1, H, W)."""
+        mu, log_var = self.encoder(frames)  # (N, Z)
+        z = mu + torch.randn_like(mu) * (0.5 * log_var).exp()  # reparameterised sample
+        recon = F.mse_loss(self.decoder(z), frames)
+        kl = 0.5 * (mu.pow(2) + log_var.exp() - 1.0 - log_var).sum(1).mean()  # nats per frame
+        _, H, W = self.frame_shape
+        loss = recon + self.beta * kl / (H * W)
+        return loss, {"recon_mse": recon.item(), "kl": kl.item()}
+
+    # ---- the interface -----------------------------------------------------------------
+    def init_state(self, batch: int, device=None):
+        zeros = torch.zeros(batch, self.hidden_dim, device=device, dtype=self._dtype())
+        # (LSTM h, LSTM c, the latent predicted for the next step)
+        return zeros, zeros.clone(), torch.zeros(batch, self.latent_dim, device=device, dtype=self._dtype())
+
+    def analysis_state(self, state) -> Tensor:
+        return state[2]  # (B, Z): the predicted next latent
+
+    def lstm_step(self, state, z: Tensor, motor: Optional[Tensor]):
+        """Advance the LSTM on latent z (B, Z); returns the new state (its [2] is z^_{t+1})."""
+        h, c, _ = state
+        x = z if not self.motor_dim else torch.cat([z, motor], dim=1)  # (B, Z + M)
+        h, c = self.lstm(x, (h, c))
+        return h, c, z + self.head(h)
+
+    def step(self, state, frame: Optional[Tensor], motor: Optional[Tensor]):
+        B = state[0].shape[0]
+        self.check_frame(frame, B)
+        self.check_motor(motor, B)
+        z = self.encode(frame) if frame is not None else state[2]  # (B, Z)
+        state = self.lstm_step(state, z, motor)
+        return state, self.decode(state[2])  # (B, 1, H, W)
+
+    def latent_rollout(self, frames: Tensor, motors: Optional[Tensor], n_observed: int) -> tuple[Tensor, Tensor]:
+        """(true latents (B, T, Z) of every frame, predicted latents (B, T-1, Z)); z^[:, t] predicts z[:, t+1].
+
+        The encoder runs under no_grad: nothing here trains the VAE.
+        """
+        B, T = frames.shape[:2]
+        with torch.no_grad():
+            z_true = self.encode(frames.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, Z)
+        state = self.init_state(B, frames.device)
+        z_hat = []
+        for t in range(T - 1):
+            z = z_true[:, t] if t < n_observed else state[2]  # observe, then feed back
+            state = self.lstm_step(state, z, motors[:, t] if self.motor_dim else None)
+            z_hat.append(state[2])
+        return z_true, torch.stack(z_hat, dim=1)  # (B, T, Z), (B, T-1, Z)
+
+    def rollout(self, frames: Tensor, motors: Optional[Tensor] = None, n_observed: int = 3,
+                return_states: bool = False):
+        # WorldModel.rollout's protocol, with encoder and decoder batched over time.
+        B, T = self.check_inputs(frames, motors, n_observed)
+        _, z_hat = self.latent_rollout(frames, motors, n_observed)
+        preds = self.decode(z_hat.flatten(0, 1)).unflatten(0, (B, T - 1))  # (B, T-1, 1, H, W)
+        return (preds, z_hat) if return_states else preds
+
+    # ---- two-stage training --------------------------------------------------------------
+    def stages(self) -> list[str]:
+        return ["vae", "lstm"]
+
+    def stage_parameters(self, stage: str) -> list[nn.Parameter]:
+        self._check_stage(stage)
+        if stage == "vae":
+            return list(self.encoder.parameters()) + list(self.decoder.parameters())
+        return list(self.lstm.parameters()) + list(self.head.parameters())
+
+    def stage_loss(self, stage: str, frames: Tensor, motors: Optional[Tensor], n_observed: int):
+        """Stage "vae": VAE loss over every frame. Stage "lstm": blind latent and frame MSE on the frozen VAE."""
+        self._check_stage(stage)
+        B, T = self.check_inputs(frames, motors, n_observed)
+        if stage == "vae":
+            k = self.vae_frames_per_sequence
+            if 0 < k < T:
+                pick = torch.rand(B, T, device=frames.device).argsort(dim=1)[:, :k]  # (B, k) distinct steps
+                frames = frames[torch.arange(B, device=frames.device)[:, None], pick]  # (B, k, 1, H, W)
+            return self.vae_loss(frames.flatten(0, 1))
+        z_true, z_hat = self.latent_rollout(frames, motors, n_observed)
+        n = n_observed
+        latent = F.mse_loss(z_hat[:, n - 1 :], z_true[:, n:])
+        logs = {"latent_mse": latent.item()}
+        loss = self.latent_loss_weight * latent
+        if self.frame_loss_weight > 0:
+            # The frame loss flows back through the decoder to the LSTM, but with the
+            # decoder's weights detached: they receive no gradient and stay frozen.
+            frozen = {k: v.detach() for k, v in self.decoder.named_parameters()}
+            preds = functional_call(self.decoder, frozen, (z_hat.flatten(0, 1),)).unflatten(0, (B, T - 1))
+            frame = blind_mse(preds, frames, n)
+            loss = loss + self.frame_loss_weight * frame
+            logs["blind_mse"] = frame.item()
+        return loss, logs
