@@ -29,7 +29,7 @@ test-fast: $(VENV)/.installed
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 reproduce: $(VENV)/.installed
-	$(VENV)/bin/nfwm reproduce --preset quick --runs runs
+	$(VENV)/bin/nfwm reproduce --preset quick --runs runs --jobs 2
 
 bench: $(VENV)/.installed
 	$(PY) bench/worlds.py
