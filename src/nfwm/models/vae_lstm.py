@@ -2,7 +2,7 @@
 
     encoder:  frame (1, H, W) -> three 4x4 stride-2 convs (32, 64, 144 maps) -> dense -> mu, log var (32)
     LSTM:     [z_t, m_t] -> hidden (240) -> z^_{t+1} = z_t + dense(hidden)
-    decoder:  z (32) -> dense -> three 4x4 stride-2 transposed convs -> sigmoid frame (1, H, W)
+    decoder:  z (32) -> dense -> three 4x4 stride-2 transposed convs -> frame (1, H, W), linear
 
 Trained in two stages, as in the paper: first the VAE on single frames, then the
 LSTM on the frozen VAE. While the model observes (t < n_observed) the LSTM reads
@@ -71,7 +71,10 @@ class Decoder(nn.Module):
         for i, deconv in enumerate(self.deconvs):
             # output_size undoes the encoder's floor division exactly (45 -> 22 -> 11 -> 5 -> 11 -> 22 -> 45).
             x = deconv(x, output_size=self.sizes[-2 - i])
-            x = F.relu(x) if i < len(self.deconvs) - 1 else torch.sigmoid(x)
+            if i < len(self.deconvs) - 1:
+                x = F.relu(x)
+        # A linear output (like the neural field's readout): a sigmoid saturates on the
+        # empty background and its vanishing gradient left the decoder stuck at the empty frame.
         return x  # (N, 1, H, W)
 
 
