@@ -1,0 +1,364 @@
+"""Experiment 2: frozen-simulator policy learning, the physics baseline, deployment and resume.
+
+Everything runs on a tiny arm (15 x 40 frames, 8-step episodes) and tiny models, so the
+gradients, the freezing, the episode protocol and the stage bookkeeping are checked
+exactly without training anything to competence.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nfwm import checkpoint
+from nfwm.config import resolve
+from nfwm.data import EVAL_EPISODES_SEED
+from nfwm.experiments import catching
+from nfwm.io import NfwmError, read_jsonl
+from nfwm.models import build_model
+from nfwm.models.catch_predictor import CatchPredictor
+from nfwm.models.policy import (PhysicsSimulator, Policy, PolicyController, PolicyTrainer, WorldModelSimulator,
+                                imagine)
+from nfwm.worlds import arm, make_world
+from nfwm.worlds.arm import ArmWorld
+
+ROOT = Path(__file__).resolve().parents[1]
+WORLD = dict(height=15, width=40, ball_start_height_m=0.9, dt_s=0.02, episode_steps=8, substeps=1)
+N_OBS = 3
+SMALL = dict(channels=[4, 4], feature_dim=8, hidden_dim=8)
+
+
+def tiny_world(cls=ArmWorld, **overrides):
+    return cls(**{**WORLD, **overrides})
+
+
+def tiny_parts(world, seed=0):
+    """A tiny neural field, catch predictor and policy, and real episode starts."""
+    torch.manual_seed(seed)
+    field = build_model("neural_field", frame_shape=world.frame_shape, motor_dim=4, channels=4)
+    predictor = CatchPredictor(world.frame_shape, **SMALL)
+    policy = Policy(world.frame_shape, **SMALL)
+    starts = catching.episode_starts(world, 4, seed=5, n_observed=N_OBS)
+    return field, predictor, policy, starts
+
+
+def trainer_for(world, field, predictor, policy, **kw):
+    sim = PhysicsSimulator(world) if field is None else WorldModelSimulator(field)
+    return PolicyTrainer(policy, sim, catching.hold_command(world.params), world.params.episode_steps,
+                         catch_predictor=predictor, **kw)
+
+
+def snapshot(module):
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def policy_grads(trainer, starts):
+    trainer.policy.zero_grad(set_to_none=True)
+    loss, _ = trainer.stage_loss("policy", starts.frames, starts.states, N_OBS)
+    loss.backward()
+    return torch.cat([p.grad.flatten() for p in trainer.policy.parameters() if p.grad is not None])
+
+
+# ---- the frozen simulator ---------------------------------------------------------------
+
+def test_policy_training_never_updates_the_world_model_or_the_catch_predictor(tmp_path, monkeypatch):
+    world = tiny_world()
+    field, predictor, policy, starts = tiny_parts(world)
+    before_field, before_pred, before_policy = snapshot(field), snapshot(predictor), snapshot(policy)
+    trainer = trainer_for(world, field, predictor, policy)
+    optimisers = []
+
+    class RecordingAdam(torch.optim.Adam):
+        def __init__(self, params, **kw):
+            super().__init__(params, **kw)
+            optimisers.append(self)
+
+    monkeypatch.setattr(torch.optim, "Adam", RecordingAdam)
+    cfg = tiny_config("neural_field")
+    scfg = catching.stage_config(cfg, "policy", dict(policy.hparams), steps=3, batch_size=2, lr=1e-2, n_train=4,
+                                 seq_len=N_OBS + 1, eval_every=0, extra={}, upstream="x")
+    catching.fit(trainer, scfg, tmp_path / "policy", starts, progress=False)
+
+    in_optimiser = {id(p) for opt in optimisers for g in opt.param_groups for p in g["params"]}
+    assert in_optimiser == {id(p) for p in policy.parameters()}
+    for frozen in (field, predictor):
+        assert not any(id(p) in in_optimiser for p in frozen.parameters())
+        assert all(p.grad is None and not p.requires_grad for p in frozen.parameters())
+        assert not frozen.training
+    assert all(torch.equal(v, field.state_dict()[k]) for k, v in before_field.items())
+    assert all(torch.equal(v, predictor.state_dict()[k]) for k, v in before_pred.items())
+    assert any(not torch.equal(v, policy.state_dict()[k]) for k, v in before_policy.items())  # the policy did learn
+    # The checkpoint holds the policy only.
+    assert set(trainer.state_dict()) == {f"policy.{k}" for k in policy.state_dict()}
+
+
+def test_policy_gradient_is_nonzero_and_flows_through_the_world_model():
+    world = tiny_world()
+    field, predictor, policy, starts = tiny_parts(world)
+    trainer = trainer_for(world, field, predictor, policy, action_reg=0.0)
+    seen = []
+
+    def watch(module, inputs, out):
+        if out.requires_grad:  # the observed steps under the hold command do not depend on the policy
+            out.register_hook(lambda g: seen.append(g.abs().sum()))
+
+    field.readout.register_forward_hook(watch)
+    grads = policy_grads(trainer, starts)
+    assert grads.abs().sum() > 0
+    blind_steps = world.params.episode_steps - 1 - N_OBS
+    assert len(seen) >= blind_steps and sum(seen) > 0  # gradient reached the field's predictions
+
+    # The world model's motor input is the only way from the policy to the score: cut it, and
+    # (with no action regulariser) the policy gets no gradient at all.
+    step = field.step
+    field.step = lambda state, frame, motor: step(state, frame, motor.detach())
+    cut = policy_grads(trainer, starts)
+    assert cut.abs().sum() == 0
+
+
+@pytest.mark.parametrize("name, kwargs", [("vae_lstm", dict(hidden_dim=16)), ("conv_lstm", dict(hidden_channels=4))])
+def test_every_world_model_can_train_a_policy(name, kwargs):
+    world = tiny_world()
+    _, predictor, policy, starts = tiny_parts(world)
+    torch.manual_seed(1)
+    model = build_model(name, frame_shape=world.frame_shape, motor_dim=4, **kwargs)
+    if name == "vae_lstm":
+        with torch.no_grad():  # its fresh head predicts "the latent stays put", blind to the motors
+            model.head.weight.normal_(std=0.1)
+    before = snapshot(model)
+    grads = policy_grads(trainer_for(world, model, predictor, policy, action_reg=0.0), starts)
+    assert grads.abs().sum() > 0
+    assert all(p.grad is None for p in model.parameters())
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in before.items())
+
+
+def test_physics_gradient_flows_through_the_true_simulator():
+    seen = []
+
+    class SpyArm(ArmWorld):
+        def step(self, state, action):
+            out = super().step(state, action)
+            if out.requires_grad:
+                out.register_hook(lambda g: seen.append(g.abs().sum()))
+            return out
+
+    world = tiny_world(SpyArm, catch_line_height_m=0.85)  # the ball reaches catching range within 8 steps
+    _, predictor, policy, starts = tiny_parts(world)
+    for scorer in ("catch_predictor", "soft_catch"):
+        seen.clear()
+        trainer = PolicyTrainer(policy, PhysicsSimulator(world), catching.hold_command(world.params),
+                                world.params.episode_steps, catch_predictor=predictor, scorer=scorer,
+                                soft_catch_fn=world.soft_catch_score, action_reg=0.0)
+        grads = policy_grads(trainer, starts)
+        assert grads.abs().sum() > 0, scorer
+        # Every state after the policy's first command (t = N_OBS - 1) passes gradient back.
+        assert len(seen) == world.params.episode_steps - N_OBS and sum(seen) > 0, scorer
+        assert all(p.grad is None for p in predictor.parameters())
+
+
+def test_loss_is_minus_the_mean_predicted_catch_probability_plus_the_action_regulariser():
+    world = tiny_world()
+    field, predictor, policy, starts = tiny_parts(world)
+    trainer = trainer_for(world, field, predictor, policy, action_reg=0.5)
+    torch.manual_seed(0)
+    loss, logs = trainer.stage_loss("policy", starts.frames, starts.states, N_OBS)
+    out = trainer.rollout(starts.frames, starts.states, N_OBS)
+    prob = torch.sigmoid(predictor(out["views"]))  # (B, T)
+    reg = out["raw"][:, N_OBS - 1:].pow(2).mean()
+    assert torch.allclose(loss, -prob.mean() + 0.5 * reg)
+    assert logs["catch_value"] == pytest.approx(prob.mean().item())
+    # The hold command drives the steps whose frames the world model observes.
+    hold = catching.hold_command(world.params)
+    assert torch.equal(out["actions"][:, : N_OBS - 1], hold.expand(len(starts.frames), N_OBS - 1, 4))
+    assert out["views"].shape == (4, world.params.episode_steps, *world.frame_shape)
+
+
+def test_time_checkpointing_gives_the_same_gradient():
+    world = tiny_world()
+    field, predictor, policy, starts = tiny_parts(world)
+    plain = policy_grads(trainer_for(world, field, predictor, policy), starts)
+    segmented = policy_grads(trainer_for(world, field, predictor, policy, segment_steps=2), starts)
+    assert torch.allclose(plain, segmented, atol=1e-6, rtol=1e-5)
+
+
+def test_imagined_physics_episode_replays_the_real_one():
+    """The physics simulator from a real start under the policy is the deployment episode, frame for frame."""
+    world = tiny_world()
+    _, _, policy, starts = tiny_parts(world)
+    hold = catching.hold_command(world.params)
+    with torch.no_grad():
+        out = imagine(policy, PhysicsSimulator(world), starts.frames, starts.states, hold, N_OBS,
+                      world.params.episode_steps)
+    real = catching.deploy(world, PolicyController(policy, hold, N_OBS), starts.states[:, 0])
+    assert torch.allclose(out["views"], real.frames, atol=1e-6)
+    assert torch.allclose(out["actions"], real.motors[:, :-1], atol=1e-6)
+    assert torch.allclose(out["views"][:, :N_OBS], starts.frames[:, :N_OBS], atol=1e-6)
+
+
+# ---- deployment ------------------------------------------------------------------------------
+
+def test_evaluation_episodes_are_fixed_and_shared():
+    world = tiny_world()
+    a = catching.evaluation_starts(world, 10)
+    b = catching.evaluation_starts(make_world("arm", **WORLD), 10)
+    assert torch.equal(a, b)
+    assert torch.equal(a, arm.initial_state(world.params, 10, torch.Generator().manual_seed(EVAL_EPISODES_SEED)))
+    assert not torch.equal(a, catching.evaluation_starts(world, 10, seed=0))
+
+
+def test_scripted_controller_rate_in_the_deployment_path_matches_the_calibration():
+    spec = importlib.util.spec_from_file_location("calibrate_catching", ROOT / "bench" / "calibrate_catching.py")
+    calib = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(calib)
+    world = make_world("arm", height=23, width=60)  # the paper's physics and episode length; a small render
+    n = 24
+    expected = calib.calibrate(n, EVAL_EPISODES_SEED, world.params)["scripted_catch_rate"]
+    rollout = catching.deploy(world, arm.scripted_catch_controller(world.params), catching.evaluation_starts(world, n))
+    assert catching.catch_rate(rollout) == expected
+    assert expected > 0.5  # the comparison is not trivially 0 == 0
+
+
+def test_exploratory_data_has_catches_and_misses():
+    world = make_world("arm", height=23, width=60, dt_s=0.02, episode_steps=24, substeps=1)
+    r = catching.exploratory_episodes(world, 48, seed=3, n_observed=N_OBS, s=catching.CatchPredictorSettings())
+    rate = catching.catch_rate(r)
+    assert 0.15 < rate < 0.7
+    hold = catching.hold_command(world.params)
+    assert torch.equal(r.motors[:, : N_OBS - 1], hold.expand(48, N_OBS - 1, 4))
+    again = catching.exploratory_episodes(world, 48, seed=3, n_observed=N_OBS, s=catching.CatchPredictorSettings())
+    assert torch.equal(r.states, again.states)
+
+
+def test_settings_are_checked():
+    with pytest.raises(NfwmError, match="extra.policy.stepz"):
+        catching.settings(tiny_config("physics", ["extra.policy.stepz=3"]))
+    with pytest.raises(NfwmError, match="extra.physics_scorer"):
+        catching.settings(tiny_config("physics", ["extra.physics_scorer=\"oracle\""]))
+    with pytest.raises(NfwmError, match="arm world"):
+        catching.check_config(resolve(tiny_preset(), "catching", "ballistic", "neural_field"))
+
+
+# ---- end to end, and resume --------------------------------------------------------------------
+
+def tiny_preset() -> dict:
+    return {"catching": {
+        "data": {"n_train": 8, "n_test": 4, "seq_len": 6, "n_observed": N_OBS, "world": dict(WORLD)},
+        "train": {"steps": 2, "batch_size": 4, "warmup_steps": 0, "checkpoint_every": 1, "log_every": 1},
+        "extra": {"eval_episodes": 6, "figure_episodes": 2, "analysis_sequences": 2,
+                  "catch_predictor": {"n_episodes": 8, "n_test_episodes": 4, "steps": 2, "batch_size": 4,
+                                      "channels": [4, 4], "feature_dim": 8, "hidden_dim": 8},
+                  "policy": {"n_starts": 4, "steps": 2, "batch_size": 2, "eval_every": 1,
+                             "channels": [4, 4], "feature_dim": 8, "hidden_dim": 8}},
+        "neural_field": {"model": {"kwargs": {"channels": 4}}},
+    }}
+
+
+def tiny_config(model, overrides=()):
+    return resolve(tiny_preset(), "catching", "arm", model, 0, list(overrides))
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("NFWM_CACHE", str(tmp_path / "cache"))
+
+
+@pytest.fixture(scope="module")
+def finished_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("NFWM_CACHE", str(root / "cache"))
+    try:
+        out = {m: (root / m, catching.run(tiny_config(m), root / m, progress=False))
+               for m in ("neural_field", "physics")}
+        # The paper's physics baseline: a catch predictor trained on real frames scores the episodes.
+        cfg = tiny_config("physics", ['extra.physics_scorer="catch_predictor"'])
+        out["physics_cp"] = (root / "physics_cp", catching.run(cfg, root / "physics_cp", progress=False))
+    finally:
+        mp.undo()
+    return out
+
+
+@pytest.mark.parametrize("key", ["neural_field", "physics", "physics_cp"])
+def test_run_writes_metrics_and_rollouts(finished_runs, key):
+    run_dir, result = finished_runs[key]
+    model = key.split("_cp")[0]
+    soft = key == "physics"  # the physics baseline's default scorer: the soft catch score, no catch predictor
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["catch_rate"] == result["catch_rate"]
+    assert 0.0 <= metrics["catch_rate"] <= 1.0 and metrics["n_episodes"] == 6
+    assert metrics["n_caught"] == round(metrics["catch_rate"] * 6)
+    assert metrics["config"]["model"]["name"] == model
+    curve = metrics["policy"]["curve"]
+    assert curve["eval_step"] == [0, 1, 2] and len(curve["real_catch_rate"]) == 3
+    assert len(curve["catch_value"]) == 2  # one metrics.jsonl line per step (log_every = 1)
+    assert set(metrics["wall_time_s"]) >= {"policy", "deploy"}
+    stages = ["policy"] + ([] if soft else ["catch_predictor"]) + (["world_model"] if model != "physics" else [])
+    assert soft == (metrics["catch_predictor"] is None)
+    assert metrics["policy"]["scorer"] == ("soft_catch" if soft else "catch_predictor")
+    if key == "physics_cp":
+        assert metrics["catch_predictor"]["reads"] == "real frames"
+        assert 0.0 <= metrics["catch_predictor"]["test"]["accuracy"] <= 1.0
+    for stage in stages:
+        assert checkpoint.read(run_dir / stage / "checkpoint.pt")["complete"]
+        assert read_jsonl(run_dir / stage / "metrics.jsonl")
+    assert (model == "physics") == (metrics["world_model"] is None)
+    with np.load(run_dir / "rollouts.npz") as z:
+        H, W = WORLD["height"], WORLD["width"]
+        assert z["deploy_positions"].shape == (2, WORLD["episode_steps"], 2, 2)
+        assert z["deploy_caught_all"].shape == (6,)
+        assert z["masks"].shape == (2, 6, 2, H, W) and z["motors"].shape == (2, 6, 4)
+        if model == "neural_field":
+            assert z["preds"].shape == (2, 5, H, W)
+            assert z["motor_channels"].shape == (2, 5, 4, H, W)
+            assert np.isfinite(metrics["world_model"]["test_blind_mse"])
+        else:
+            assert "preds" not in z
+    # metrics.json is written last: its presence means the run is complete.
+    newest = max(p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file() and p.name != "metrics.json")
+    assert (run_dir / "metrics.json").stat().st_mtime_ns >= newest
+
+
+def test_every_policy_faces_the_same_evaluation_episodes(finished_runs):
+    (a, _), (b, _) = finished_runs["neural_field"], finished_runs["physics"]
+    with np.load(a / "rollouts.npz") as za, np.load(b / "rollouts.npz") as zb:
+        starts = za["eval_start_states"]
+        assert np.array_equal(starts, zb["eval_start_states"])
+    assert np.array_equal(starts, catching.evaluation_starts(make_world("arm", **WORLD), 6).numpy())
+
+
+def test_killed_after_stage_one_resumes_at_stage_two(tmp_path, cache, monkeypatch):
+    cfg, run_dir = tiny_config("neural_field"), tmp_path / "run"
+
+    class Killed(Exception):
+        pass
+
+    def killed(*args, **kwargs):
+        raise Killed("killed during stage 2")
+
+    monkeypatch.setattr(CatchPredictor, "stage_loss", killed)
+    with pytest.raises(Killed):
+        catching.run(cfg, run_dir, progress=False)
+    monkeypatch.undo()
+    wm = run_dir / "world_model"
+    assert checkpoint.read(wm / "checkpoint.pt")["complete"]
+    assert not (run_dir / "metrics.json").exists()
+    wm_bytes, wm_lines = (wm / "checkpoint.pt").read_bytes(), (wm / "metrics.jsonl").read_text()
+
+    fitted = []
+    real_fit = catching.fit
+    monkeypatch.setattr(catching, "fit", lambda model, scfg, stage_dir, *a, **k: fitted.append(Path(stage_dir).name)
+                        or real_fit(model, scfg, stage_dir, *a, **k))
+    catching.run(cfg, run_dir, progress=False)
+    assert fitted == ["catch_predictor", "policy"]  # stage 1 was not trained again
+    assert (wm / "checkpoint.pt").read_bytes() == wm_bytes and (wm / "metrics.jsonl").read_text() == wm_lines
+    assert (run_dir / "metrics.json").exists()
+
+    # A finished run reruns no stage at all.
+    fitted.clear()
+    catching.run(cfg, run_dir, progress=False)
+    assert fitted == []
