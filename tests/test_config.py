@@ -134,7 +134,9 @@ def test_malformed_overrides_are_refused(text):
 def test_overrides_apply_and_nest():
     cfg = quick("train.lr=3e-4", "train.lr_schedule=constant", "model.kwargs.channels=8", "extra.a.b=1")
     assert cfg.train.lr == 3e-4 and cfg.train.lr_schedule == "constant"
-    assert cfg.model.kwargs == {"channels": 8} and cfg.extra == {"a": {"b": 1}}
+    # The override joins the preset's model kwargs (the field's recipe) instead of replacing them.
+    assert cfg.model.kwargs["channels"] == 8 and cfg.model.kwargs["kernel_init"] == "identity"
+    assert cfg.extra == {"a": {"b": 1}}
     assert quick("train.lr=1e-3", "train.lr=5e-4").train.lr == 5e-4  # later overrides win
 
 

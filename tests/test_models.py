@@ -105,7 +105,7 @@ def test_gating_multiplies_exactly_the_first_M_channels():
 def test_information_moves_at_most_half_the_kernel_per_step(steps):
     torch.manual_seed(3)
     # A strong random kernel (gain 3) so the perturbation's influence is nowhere small by accident.
-    field = NeuralField(frame_shape=(1, 33, 33), channels=4, init_gain=3.0).double()
+    field = NeuralField(frame_shape=(1, 33, 33), channels=4, kernel_init="random", init_gain=3.0).double()
     h0 = torch.rand(1, 4, 33, 33, dtype=torch.float64)
     bumped = h0.clone()
     bumped[0, 1, 16, 16] += 1.0
@@ -135,9 +135,10 @@ def test_conv_gain_bound_bounds_the_operator_norm():
     assert F.conv2d(v, weight, padding=3).norm() > 0.9 * bound
 
 
+@pytest.mark.parametrize("kernel_init", ["identity", "random"])
 @pytest.mark.parametrize("setting", [BALLISTIC, ARM], ids=["ballistic", "arm"])
-def test_fresh_field_activity_stays_bounded_over_a_40_step_blind_rollout(setting):
-    model = make("neural_field", setting)
+def test_fresh_field_activity_stays_bounded_over_a_40_step_blind_rollout(setting, kernel_init):
+    model = make("neural_field", setting, kernel_init=kernel_init)
     frames, motors = sample(setting, batch=3, steps=44)
     _, states = model.rollout(frames, motors, n_observed=3, return_states=True)  # (B, 43, C, H, W)
     norms = states.flatten(2).norm(dim=2)  # (B, 43)
@@ -314,11 +315,21 @@ def test_bad_inputs_raise_value_error_naming_the_shape(name):
         ballistic.rollout(torch.rand(2, 5, 1, 32, 32), torch.rand(2, 5, 4), 3)
 
 
+def test_identity_init_holds_activity_in_place():
+    field = NeuralField(frame_shape=(1, 16, 16), channels=4, kernel_init="identity", init_noise=0.0, init_gain=0.99)
+    h = torch.rand(1, 4, 16, 16)
+    h1, _ = field.step(h, None, None)
+    assert torch.allclose(h1, 0.99 * h, atol=1e-5)  # dt/tau = 1: h1 = K * ReLU(h) = 0.99 h
+    assert conv_gain_bound(field.lateral.weight, 16, 16).item() == pytest.approx(0.99, rel=1e-4)
+
+
 def test_bad_hyperparameters_raise_value_error():
     with pytest.raises(ValueError, match="kernel_size"):
         NeuralField(kernel_size=6)
     with pytest.raises(ValueError, match="dt_over_tau"):
         NeuralField(dt_over_tau=1.5)
+    with pytest.raises(ValueError, match="kernel_init"):
+        NeuralField(kernel_init="orthogonal")
     with pytest.raises(ValueError, match="channels"):
         NeuralField(motor_dim=4, channels=3)
     with pytest.raises(ValueError, match="frame_shape"):

@@ -61,6 +61,15 @@ def cmd_train(args) -> int:
     from .experiments import run_experiment
     from .training import TrainingInterrupted
 
+    import signal
+
+    def exit_requeueable(signum, frame):
+        # Outside the training loop (data generation, evaluation) there is nothing to
+        # checkpoint: every file is written atomically, so stop with the requeue status.
+        raise SystemExit(143)
+
+    for sig in (signal.SIGTERM, signal.SIGUSR2):
+        signal.signal(sig, exit_requeueable)
     world = args.world or ("arm" if args.experiment == "catching" else "ballistic")
     overrides = list(args.set)
     if args.device:

@@ -67,7 +67,11 @@ class NfwmEnv(gym.Env):
         if self.world.action_dim == 0:
             act = None
         else:
-            act = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(1, self.world.action_dim)
+            action = np.asarray(action, dtype=np.float32)
+            if action.shape != (self.world.action_dim,) or not np.isfinite(action).all():
+                raise ValueError(f"action must be a finite array of shape ({self.world.action_dim},), "
+                                 f"got shape {action.shape}")
+            act = torch.as_tensor(action).reshape(1, self.world.action_dim)
         caught_before = self.world.caught(self._state)
         self._state = self.world.step(self._state, act)
         caught_now = self.world.caught(self._state)

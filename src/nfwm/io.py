@@ -81,9 +81,15 @@ def sha256_bytes(data: bytes) -> str:
 
 def append_jsonl(path: str | os.PathLike, record: dict) -> None:
     """Append one JSON line. A torn last line (a kill mid-write) is skipped by `read_jsonl`."""
-    with open(path, "a", encoding="utf-8") as f:
-        f.write(json.dumps(record, allow_nan=True) + "\n")
-        f.flush()
+    try:
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(record, allow_nan=True) + "\n")
+            f.flush()
+    except OSError as exc:
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise NfwmError(f"no space left to append to {path}: free some disk space and rerun "
+                            "(the last checkpoint is intact)") from exc
+        raise
 
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:

@@ -171,8 +171,17 @@ def sweep_settings(preset: dict, name: str = "preset") -> dict:
         if key == "seeds":
             out[key] = _check_seeds(value, where)
         else:
-            out[key] = _check_names(value, where, EXPERIMENTS if key == "experiments" else None)
+            out[key] = _check_names(value, where, _allowed_names(key))
     return out
+
+
+def _allowed_names(key: str) -> tuple[str, ...]:
+    """The names a [sweep] list may hold: experiments, registered worlds and models."""
+    from .models import MODELS
+    from .worlds import WORLD_NAMES
+
+    return {"experiments": tuple(EXPERIMENTS), "prediction_worlds": WORLD_NAMES,
+            "prediction_models": tuple(MODELS), "catching_models": (*MODELS, "physics")}[key]
 
 
 def grid(preset: dict, seeds: int | None = None, experiments=None, name: str = "preset") -> list[RunSpec]:
@@ -733,8 +742,10 @@ def reproduce(preset: str | Path, runs_dir: str | Path = "runs", seeds: int | No
         overrides.insert(0, f"train.threads={threads}")
     # Every run's config resolved here first: a typo in an override or the preset fails
     # now, in one line, instead of once per run in its train.log.
+    from .experiments import check_buildable
+
     for spec in specs:
-        resolve(preset, spec.experiment, spec.world, spec.model, spec.seed, overrides)
+        check_buildable(resolve(preset, spec.experiment, spec.world, spec.model, spec.seed, overrides))
 
     runs = Path(runs_dir).resolve()
     runs.mkdir(parents=True, exist_ok=True)

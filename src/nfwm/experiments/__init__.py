@@ -26,12 +26,29 @@ def is_finished(run_dir: str | Path) -> bool:
     return (Path(run_dir) / DONE_FILE).exists()
 
 
-def run_experiment(cfg, runs_dir: str | Path, progress: bool = True) -> Path:
-    """Run (or resume, or skip if finished) the run that `cfg` describes; returns its directory."""
+def check_buildable(cfg) -> None:
+    """Build the run's world and model once, so a bad `data.world`, model name or `model.kwargs`
+    is a one-line NfwmError before anything is written (the config layer checks only types)."""
     from ..io import NfwmError
+    from ..models import MODELS, build_model
+    from ..worlds import make_world
 
     if cfg.experiment not in EXPERIMENTS:
         raise NfwmError(f"unknown experiment {cfg.experiment!r}: choose one of {', '.join(EXPERIMENTS)}")
+    world = make_world(cfg.world, **cfg.data.world)  # ParamError names the parameter
+    allowed = set(MODELS) | ({"physics"} if cfg.experiment == "catching" else set())
+    if cfg.model.name not in allowed:
+        raise NfwmError(f"unknown model {cfg.model.name!r} for {cfg.experiment}: choose one of {', '.join(sorted(allowed))}")
+    if cfg.model.name in MODELS:
+        try:
+            build_model(cfg.model.name, frame_shape=world.frame_shape, motor_dim=world.action_dim, **cfg.model.kwargs)
+        except (TypeError, ValueError) as exc:
+            raise NfwmError(f"model.kwargs {cfg.model.kwargs} for {cfg.model.name}: {exc}") from exc
+
+
+def run_experiment(cfg, runs_dir: str | Path, progress: bool = True) -> Path:
+    """Run (or resume, or skip if finished) the run that `cfg` describes; returns its directory."""
+    check_buildable(cfg)
     run_dir = run_dir_for(runs_dir, cfg.experiment, cfg.world, cfg.model.name, cfg.seed)
     if not is_finished(run_dir):
         importlib.import_module(EXPERIMENTS[cfg.experiment]).run(cfg, run_dir, progress=progress)

@@ -490,7 +490,14 @@ def _timed(fn):
 
 def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     """Run (or resume) one catching run; returns what it writes to metrics.json."""
+    # Everything a user can get wrong is checked before anything is written.
     s = check_config(cfg)
+    world = make_world("arm", **cfg.data.world)
+    n_obs, T = cfg.data.n_observed, world.params.episode_steps
+    if T <= n_obs:
+        raise NfwmError(f"the arm's episode_steps={T} must be > data.n_observed={n_obs}")
+    device = resolve_device(cfg.train.device)
+    physics = cfg.model.name == PHYSICS
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     config_text = to_toml(cfg)
@@ -498,12 +505,6 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     atomic_write_text(run_dir / "config.toml", config_text)
     if cfg.train.threads > 0:
         torch.set_num_threads(cfg.train.threads)
-    device = resolve_device(cfg.train.device)
-    physics = cfg.model.name == PHYSICS
-    world = make_world("arm", **cfg.data.world)
-    n_obs, T = cfg.data.n_observed, world.params.episode_steps
-    if T <= n_obs:
-        raise NfwmError(f"the arm's episode_steps={T} must be > data.n_observed={n_obs}")
     wall = {}
 
     # ---- stage 1: the arm world model from motor babbling ----------------------------------

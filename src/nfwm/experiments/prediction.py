@@ -27,7 +27,7 @@ import torch
 from .. import data as datasets
 from ..analysis import metrics
 from ..config import RunConfig, to_toml
-from ..io import atomic_savez, atomic_write_json, atomic_write_text
+from ..io import NfwmError, atomic_savez, atomic_write_json, atomic_write_text
 from ..models import build_model, count_parameters
 from ..training import fit, resolve_device
 
@@ -71,6 +71,8 @@ def evaluate(preds: torch.Tensor, frames: torch.Tensor, n_observed: int) -> dict
 
 
 def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
+    if cfg.extra:
+        raise NfwmError(f"the prediction experiment takes no extra settings, got extra.{sorted(cfg.extra)[0]}")
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     config_text = to_toml(cfg)

@@ -57,9 +57,9 @@ class NeuralField(WorldModel):
         channels: int = 16,
         kernel_size: int = 7,
         input_kernel_size: int = 7,
-        dt_over_tau: float = 0.5,
-        init_gain: float = 0.9,
-        kernel_init: str = "random",
+        dt_over_tau: float = 1.0,
+        init_gain: float = 0.99,
+        kernel_init: str = "identity",
         init_noise: float = 0.1,
     ):
         """

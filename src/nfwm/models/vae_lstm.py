@@ -89,7 +89,7 @@ class VAELSTM(WorldModel):
         motor_dim: int = 0,
         latent_dim: int = 32,
         hidden_dim: int = 240,
-        beta: float = 1.0,
+        beta: float = 1e-3,
         latent_loss_weight: float = 1.0,
         frame_loss_weight: float = 1.0,
         vae_frames_per_sequence: int = 4,

@@ -577,6 +577,13 @@ class ArmWorld(World):
         return initial_state(self.params, batch, generator)
 
     def step(self, state, action):
+        B = state.shape[0] if state.dim() == 2 else None
+        if state.dim() != 2 or state.shape[1] != STATE_DIM:
+            raise ValueError(f"state must have shape (B, {STATE_DIM}), got {tuple(state.shape)}")
+        if not isinstance(action, torch.Tensor) or tuple(action.shape) != (B, 4) or action.dtype != state.dtype:
+            got = tuple(action.shape) if isinstance(action, torch.Tensor) else type(action).__name__
+            raise ValueError(f"action must be a {state.dtype} tensor of shape (B, 4) with B={B}, got {got}"
+                             + (f" {action.dtype}" if isinstance(action, torch.Tensor) else ""))
         return step(state, action, self.params)
 
     def layers(self, state):
