@@ -89,3 +89,24 @@ def test_train_bad_config_is_one_line_exit_2_nothing_written(tmp_path, args, nee
 def test_unknown_command_exits_2():
     code, _, err = nfwm("frobnicate")
     assert code == 2 and "invalid choice" in err
+
+
+def test_animate_pretrained_ballistic(tmp_path):
+    out = tmp_path / "field.gif"
+    assert main(["animate", "--pretrained", "ballistic", "--out", str(out)]) == 0
+    import imageio.v3 as iio
+
+    frames = iio.imread(out)
+    assert frames.ndim == 4 and frames.shape[0] > 10
+
+
+def test_report_on_empty_runs_dir_names_the_gaps(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    code = main(["report", str(runs)])
+    err = capsys.readouterr().err
+    if code == 0:
+        macros = (runs / "report" / "results_macros.tex").read_text()
+        assert "MISSING" in macros and "\\textbf{??}" in macros
+    else:
+        assert code == 2 and err.strip().startswith("nfwm: error:")
