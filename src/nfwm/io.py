@@ -95,7 +95,7 @@ def append_jsonl(path: str | os.PathLike, record: dict) -> None:
             f.flush()
     except OSError as exc:
         if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise NfwmError(f"no space left to append to {path}: free some disk space and rerun "
+            raise NfwmError(f"no space left to write {path} (a log line): free some disk space and rerun "
                             "(the last checkpoint is intact)") from exc
         raise
 
