@@ -57,10 +57,6 @@ def cmd_models(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from .config import resolve
-    from .experiments import run_experiment
-    from .training import TrainingInterrupted
-
     import signal
 
     def exit_requeueable(signum, frame):
@@ -68,8 +64,19 @@ def cmd_train(args) -> int:
         # checkpoint: every file is written atomically, so stop with the requeue status.
         raise SystemExit(143)
 
-    for sig in (signal.SIGTERM, signal.SIGUSR2):
-        signal.signal(sig, exit_requeueable)
+    previous = {sig: signal.signal(sig, exit_requeueable) for sig in (signal.SIGTERM, signal.SIGUSR2)}
+    try:
+        return _train(args)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _train(args) -> int:
+    from .config import resolve
+    from .experiments import run_experiment
+    from .training import TrainingInterrupted
+
     world = args.world or ("arm" if args.experiment == "catching" else "ballistic")
     overrides = list(args.set)
     if args.device:
