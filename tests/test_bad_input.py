@@ -13,8 +13,8 @@
 - Arrays of the wrong shape or dtype given to the Python API (model.rollout, model.step,
   the Gymnasium envs and World.step) raise ValueError naming the expected shape.
 
-Tests marked `xfail(strict=True)` exercise a known bug (docs/reliability.md lists them):
-they pass once the bug is fixed, and then the marker has to go. Each test records what it
+Tests given a `bug=` description guard a bug they found, now fixed (docs/reliability.md
+lists them). Each test records what it
 tried in the `reliability` fixture (tests/reliability_log.py).
 """
 

@@ -16,8 +16,7 @@ sweep, two sweeps at once, a full disk) and checks two things afterwards:
 Kill points and delays come from seeded generators, so a failure can be replayed. Each
 test records what it tried in the `reliability` fixture (tests/reliability_log.py);
 bench/reliability_table.py turns those records into the table of docs/reliability.md.
-Tests marked `xfail(strict=True)` exercise a known bug (see docs/reliability.md): they
-pass once the bug is fixed, and then the marker has to go.
+Tests given a `bug=` description guard a bug they found, now fixed (see docs/reliability.md).
 """
 
 from __future__ import annotations
