@@ -316,7 +316,8 @@ def test_bad_inputs_raise_value_error_naming_the_shape(name):
 
 
 def test_identity_init_holds_activity_in_place():
-    field = NeuralField(frame_shape=(1, 16, 16), channels=4, kernel_init="identity", init_noise=0.0, init_gain=0.99)
+    field = NeuralField(frame_shape=(1, 16, 16), channels=4, kernel_init="identity", init_noise=0.0, init_gain=0.99,
+                        dt_over_tau=1.0)
     h = torch.rand(1, 4, 16, 16)
     h1, _ = field.step(h, None, None)
     assert torch.allclose(h1, 0.99 * h, atol=1e-5)  # dt/tau = 1: h1 = K * ReLU(h) = 0.99 h

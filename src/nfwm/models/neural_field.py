@@ -40,8 +40,10 @@ def conv_gain_bound(weight: Tensor, height: int, width: int) -> Tensor:
     frequencies. weight (C_out, C_in, k, k) -> scalar tensor.
     """
     k_h, k_w = weight.shape[-2:]
-    spectrum = torch.fft.fft2(weight, s=(height + k_h - 1, width + k_w - 1))  # (C_out, C_in, H', W')
-    per_freq = spectrum.permute(2, 3, 0, 1)  # (H', W', C_out, C_in)
+    # The kernel is real, so frequencies w and -w have conjugate transfer matrices with the
+    # same singular values: the half spectrum of rfft2 holds the maximum.
+    spectrum = torch.fft.rfft2(weight, s=(height + k_h - 1, width + k_w - 1))  # (C_out, C_in, H', W'//2+1)
+    per_freq = spectrum.permute(2, 3, 0, 1)  # (H', W'//2+1, C_out, C_in)
     return torch.linalg.matrix_norm(per_freq, ord=2).max()
 
 
