@@ -1,0 +1,327 @@
+"""Distance to the machine's limit: the neural field's training step against the matmul rate.
+
+    python bench/throughput.py                                  # ballistic + quick arm, 1 and 2 threads
+    python bench/throughput.py --compile --paper                # also torch.compile, and the paper-size arm
+    python bench/throughput.py --threads 1 2 4 --repeat 5       # more threads, more repeats
+    python bench/throughput.py --device cuda --amp --compile --paper
+
+One process. First the single-precision matmul rate of the machine: `a @ b` of two
+n x n matrices (`--matmul-n`, default 2048 on the CPU, 8192 on CUDA), the best of
+`--repeat` runs, GFLOP/s = 2 n^3 / t. Then the neural field's training step, the
+forward and backward of `stage_loss("field", ...)` over the full blind horizon
+(no curriculum, no optimiser step), on real frames of its world:
+
+    ballistic    16 channels, 32 x 32, batch 16 x 50 frames  (quick preset, Exp. 1)
+    arm_quick    32 channels, 23 x 60, batch 4 x 24 frames   (quick preset, Exp. 2-3 world model)
+    arm_paper    32 channels, 45 x 120, batch 8 x 50 frames  (paper size, with --paper)
+
+FLOPs are counted analytically (multiply-adds count 2; element-wise work is left out).
+With B the batch, T the frames, S = T - 1 the updates, C the channels, k = 7 the lateral
+kernel, k_in = 7 the input kernel, n_in = min(n_observed, S) the observed frames and H x W
+the frame:
+
+    lateral  L = 2 B S C^2 k^2 H W       the C x C, 7 x 7 convolution K, once per update
+    input    I = 2 B n_in C k_in^2 H W   W_in on the observed frames
+    readout  R = 2 B S C H W             the 1 x 1 readout W_out
+    forward  = L + I + R
+    step     = 3 L + 2 I + 3 R           backward: grad of input and weight for K and W_out
+                                         (2x forward), grad of the weight only for W_in
+                                         (the frames need none)
+
+The lateral convolution is over 99% of it (`lateral_share`). GFLOP/s = step FLOPs / seconds per step, and
+`ratio_to_matmul` divides that by the matmul rate at the same thread count (on CUDA by
+the TF32 rate when cuDNN may use TF32 for convolutions, its default; with --amp by the
+bf16 rate). `lateral_conv_forward` times the convolution K alone, S times over a
+(B, C, H, W) map, to separate the kernel's own speed from the rest of the step.
+
+Levers, each timed side by side with the plain (`eager`) step at every thread count,
+the repeats interleaved so that the shared machine's noise falls on all alike:
+
+    channels_last   the model's weights and the field state in torch.channels_last
+    compile         (--compile) torch.compile of NeuralField.update, the one update the
+                    rollout loops over, compiled again for each thread count (compiled
+                    CPU kernels fix theirs); its compile time (the first step, minus a
+                    plain step) is reported apart, and is shorter when inductor's on-disk
+                    cache already holds the kernels from an earlier run; a failure is
+                    reported and skipped
+    threads         torch.set_num_threads for each of --threads (CPU; default 1 2)
+
+--amp runs the step under torch.autocast with bfloat16. Timings synchronise CUDA before
+and after every step. Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import time
+
+import torch
+
+from nfwm.config import resolve
+from nfwm.data import generate
+from nfwm.models import build_model, count_parameters
+from nfwm.worlds import make_world
+
+# name -> (preset, experiment, world, batch, frames); batch or frames None: the preset's.
+CONFIGS = {
+    "ballistic": ("quick", "prediction", "ballistic", None, None),
+    "arm_quick": ("quick", "catching", "arm", None, None),
+    "arm_paper": ("paper", "catching", "arm", 8, None),
+}
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def field_flops(B: int, T: int, C: int, H: int, W: int, k: int, k_in: int, n_observed: int) -> dict:
+    """Analytic FLOPs of one forward and one training step (forward + backward), see the docstring."""
+    S = T - 1
+    n_in = min(n_observed, S)
+    lateral = 2 * B * S * C * C * k * k * H * W
+    inp = 2 * B * n_in * C * k_in * k_in * H * W
+    readout = 2 * B * S * C * H * W
+    return {"lateral": lateral, "input": inp, "readout": readout,
+            "forward": lateral + inp + readout, "step": 3 * lateral + 2 * inp + 3 * readout}
+
+
+def matmul_rate(n: int, repeat: int, device: torch.device, dtype: torch.dtype = torch.float32,
+                tf32: bool = False) -> float:
+    """Best GFLOP/s of an n x n matmul."""
+    if device.type == "cuda":
+        previous = torch.backends.cuda.matmul.allow_tf32
+        torch.backends.cuda.matmul.allow_tf32 = tf32
+    try:
+        g = torch.Generator(device=device).manual_seed(0)
+        a = torch.randn(n, n, device=device, dtype=dtype, generator=g)
+        b = torch.randn(n, n, device=device, dtype=dtype, generator=g)
+        out = torch.empty(n, n, device=device, dtype=dtype)
+        torch.mm(a, b, out=out)  # warm up
+        sync(device)
+        best = math.inf
+        for _ in range(max(1, repeat)):
+            t0 = time.perf_counter()
+            torch.mm(a, b, out=out)
+            sync(device)
+            best = min(best, time.perf_counter() - t0)
+        return 2 * n**3 / best / 1e9
+    finally:
+        if device.type == "cuda":
+            torch.backends.cuda.matmul.allow_tf32 = previous
+
+
+class Case:
+    """One neural field, its batch and one way of running its training step."""
+
+    def __init__(self, name: str, variant: str, spec: dict, device: torch.device, amp: bool):
+        self.name, self.variant, self.device, self.amp = name, variant, device, amp
+        torch.manual_seed(0)
+        model = build_model("neural_field", frame_shape=spec["frame_shape"], motor_dim=spec["motor_dim"],
+                            **spec["kwargs"]).to(device)
+        self.frames = spec["frames"].to(device)  # (B, T, 1, H, W)
+        self.motors = None if spec["motors"] is None else spec["motors"].to(device)  # (B, T, M)
+        self.n_observed = spec["n_observed"]
+        if variant == "channels_last":
+            model = model.to(memory_format=torch.channels_last)
+            init_state = model.init_state
+            model.init_state = lambda batch, device=None: init_state(batch, device).contiguous(
+                memory_format=torch.channels_last)
+        elif variant == "compile":
+            torch._dynamo.reset()  # compiled CPU kernels fix their thread count when generated
+            model.update = torch.compile(model.update)
+        self.model = model
+
+    def step(self) -> None:
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp):
+            loss, _ = self.model.stage_loss("field", self.frames, self.motors, self.n_observed)
+        self.model.zero_grad(set_to_none=True)
+        loss.backward()
+
+    def timed_step(self) -> float:
+        sync(self.device)
+        t0 = time.perf_counter()
+        self.step()
+        sync(self.device)
+        return time.perf_counter() - t0
+
+
+def lateral_conv_rate(spec: dict, repeat: int, device: torch.device, amp: bool) -> dict:
+    """Forward of the lateral convolution alone, S times on a (B, C, H, W) map, under no_grad."""
+    B, T = spec["frames"].shape[:2]
+    C, (_, H, W) = spec["kwargs"].get("channels", 16), spec["frame_shape"]
+    k = spec["kwargs"].get("kernel_size", 7)
+    conv = torch.nn.Conv2d(C, C, k, padding=k // 2, bias=False).to(device)
+    x = torch.rand(B, C, H, W, device=device)
+    flops = 2 * B * (T - 1) * C * C * k * k * H * W
+    best = math.inf
+    with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+        conv(x)
+        for _ in range(max(1, repeat)):
+            sync(device)
+            t0 = time.perf_counter()
+            for _ in range(T - 1):
+                conv(x)
+            sync(device)
+            best = min(best, time.perf_counter() - t0)
+    return {"seconds": round(best, 4), "gflops": round(flops / best / 1e9, 2)}
+
+
+def make_spec(name: str, paper_batch: int) -> dict:
+    preset, experiment, world_name, batch, seq_len = CONFIGS[name]
+    cfg = resolve(preset, experiment, world_name, "neural_field")
+    if name == "arm_paper":
+        batch = paper_batch
+    B, T = batch or cfg.train.batch_size, seq_len or cfg.data.seq_len
+    world = make_world(world_name, **cfg.data.world)
+    r = generate(world, B, T, seed=0, actions="babbling" if world.action_dim else None)
+    return {"frame_shape": world.frame_shape, "motor_dim": world.action_dim, "kwargs": dict(cfg.model.kwargs),
+            "frames": r.frames, "motors": r.motors, "n_observed": cfg.data.n_observed, "batch": B, "seq_len": T}
+
+
+def run_config(name: str, spec: dict, variants: list[str], threads: int, repeat: int, device: torch.device,
+               amp: bool, reference_gflops: float) -> tuple[list[dict], dict]:
+    """Every variant's step at one thread count, and the lateral convolution alone."""
+    torch.set_num_threads(threads)
+    flops = spec["flops"]
+    cases, first, failed = {}, {}, {}
+    for v in variants:
+        try:
+            case = Case(name, v, spec, device, amp)
+            first[v] = case.timed_step()  # warm-up; for `compile` this is where compilation happens
+            cases[v] = case
+        except Exception as exc:  # a lever that does not work here is reported, not fatal
+            lines = str(exc).strip().splitlines()
+            failed[v] = f"{type(exc).__name__}: {lines[0][:300] if lines else ''}"
+    times = {v: math.inf for v in cases}
+    for _ in range(max(1, repeat)):
+        for v, case in cases.items():
+            times[v] = min(times[v], case.timed_step())
+    runs = []
+    for v in variants:
+        row = {"threads": threads, "variant": v}
+        if v in failed:
+            row["error"] = failed[v]
+        else:
+            t = times[v]
+            row.update(seconds_per_step=round(t, 4), gflops=round(flops["step"] / t / 1e9, 2),
+                       ratio_to_matmul=round(flops["step"] / t / 1e9 / reference_gflops, 3),
+                       first_step_s=round(first[v], 3))
+            if v == "compile":
+                row["compile_s"] = round(max(0.0, first[v] - times.get("eager", t)), 2)
+        runs.append(row)
+    cases.clear()
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+    conv = {"threads": threads, **lateral_conv_rate(spec, repeat, device, amp)}
+    conv["ratio_to_matmul"] = round(conv["gflops"] / reference_gflops, 3)
+    return runs, conv
+
+
+def describe(name: str, spec: dict) -> dict:
+    _, H, W = spec["frame_shape"]
+    kw = spec["kwargs"]
+    C = kw.get("channels", 16)
+    spec["flops"] = flops = field_flops(spec["batch"], spec["seq_len"], C, H, W, kw.get("kernel_size", 7),
+                                        kw.get("input_kernel_size", 7), spec["n_observed"])
+    torch.manual_seed(0)
+    n_params = count_parameters(build_model("neural_field", frame_shape=spec["frame_shape"],
+                                            motor_dim=spec["motor_dim"], **kw))
+    return {"config": name, "frame": [H, W], "channels": C, "motor_dim": spec["motor_dim"], "n_params": n_params,
+            "batch": spec["batch"], "seq_len": spec["seq_len"], "n_observed": spec["n_observed"],
+            "gflop_forward": round(flops["forward"] / 1e9, 3), "gflop_per_step": round(flops["step"] / 1e9, 3),
+            "lateral_share": round(3 * flops["lateral"] / flops["step"], 4)}
+
+
+def summarise(result: dict) -> dict:
+    """Speed-ups of each lever: variant vs eager at the same threads, and most vs fewest threads."""
+    ok = {(r["variant"], r["threads"]): r["seconds_per_step"] for r in result["runs"] if "seconds_per_step" in r}
+    s = {}
+    threads = sorted({t for (_, t) in ok})
+    for (v, t), sec in ok.items():
+        if v != "eager" and ("eager", t) in ok:
+            s[f"{v}_vs_eager_threads{t}"] = round(ok[("eager", t)] / sec, 3)
+    if len(threads) > 1:
+        lo, hi = threads[0], threads[-1]
+        for v in dict.fromkeys(v for (v, _) in ok):
+            if (v, lo) in ok and (v, hi) in ok:
+                s[f"threads{hi}_vs_threads{lo}_{v}"] = round(ok[(v, lo)] / ok[(v, hi)], 3)
+    return s
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, nargs="+", default=None,
+                        help="torch thread counts to compare (default: 1 2 on the CPU, torch's default on CUDA)")
+    parser.add_argument("--repeat", type=int, default=3, help="timed steps per case; the best is reported")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    parser.add_argument("--amp", action="store_true", help="bfloat16 autocast for the field's step")
+    parser.add_argument("--compile", action="store_true", help="also time torch.compile of the field's update")
+    parser.add_argument("--no-channels-last", action="store_true", help="skip the channels_last variant")
+    parser.add_argument("--paper", action="store_true", help="also the paper-size arm field (45 x 120)")
+    parser.add_argument("--paper-batch", type=int, default=8)
+    parser.add_argument("--configs", nargs="+", choices=sorted(CONFIGS), default=None,
+                        help="which fields (default: ballistic arm_quick, plus arm_paper with --paper)")
+    parser.add_argument("--matmul-n", type=int, default=0, help="matmul side (0: 2048 on the CPU, 8192 on CUDA)")
+    args = parser.parse_args()
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda but torch sees no CUDA device")
+    device = torch.device(args.device)
+    threads = args.threads or ([1, 2] if device.type == "cpu" else [torch.get_num_threads()])
+    configs = args.configs or (["ballistic", "arm_quick"] + (["arm_paper"] if args.paper else []))
+    variants = ["eager"] + ([] if args.no_channels_last else ["channels_last"]) + (["compile"] if args.compile else [])
+    n = args.matmul_n or (2048 if device.type == "cpu" else 8192)
+
+    matmul = []
+    for t in threads:
+        torch.set_num_threads(t)
+        row = {"threads": t, "n": n, "fp32_gflops": round(matmul_rate(n, args.repeat, device), 1)}
+        if device.type == "cuda":
+            row["tf32_gflops"] = round(matmul_rate(n, args.repeat, device, tf32=True), 1)
+        if args.amp:
+            row["bf16_gflops"] = round(matmul_rate(n, args.repeat, device, dtype=torch.bfloat16), 1)
+        matmul.append(row)
+    if args.amp:
+        ref_key = "bf16_gflops"
+    elif device.type == "cuda" and torch.backends.cudnn.allow_tf32:
+        ref_key = "tf32_gflops"
+    else:
+        ref_key = "fp32_gflops"
+
+    results = []
+    for name in configs:
+        spec = make_spec(name, args.paper_batch)
+        result = {**describe(name, spec), "runs": [], "lateral_conv_forward": []}
+        for row in matmul:
+            runs, conv = run_config(name, spec, variants, row["threads"], args.repeat, device, args.amp, row[ref_key])
+            result["runs"] += runs
+            result["lateral_conv_forward"].append(conv)
+        result["speedups"] = summarise(result)
+        results.append(result)
+    out = {"benchmark": "throughput", "torch": torch.__version__, "threads": threads,
+           "cpu": cpu_model(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
+           "device": str(device), "amp": "bfloat16" if args.amp else None, "repeat": args.repeat,
+           "matmul_reference": ref_key, "matmul": matmul, "results": results}
+    if device.type == "cuda":
+        out["gpu"] = torch.cuda.get_device_name(device)
+        out["cudnn_allow_tf32"] = torch.backends.cudnn.allow_tf32
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
