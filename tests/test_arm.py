@@ -207,6 +207,19 @@ def test_soft_catch_score_is_a_differentiable_catch_surrogate():
     assert scripted_score.mean() > score.detach().mean() + 0.2
 
 
+def test_soft_catch_trace_is_a_running_max_that_ends_at_the_score():
+    world = arm.ArmWorld()
+    start = world.initial_state(16, gen(0))
+    roll = world.simulate(16, P.episode_steps, gen(0), actions=arm.scripted_catch_controller(P), state=start)
+    trace = world.soft_catch_trace(roll.states)  # (B, T)
+    assert trace.shape == roll.caught.shape and (trace >= 0).all() and (trace <= 1).all()
+    assert (trace[:, 1:] >= trace[:, :-1]).all()  # never decreases, like caught-by-t
+    assert torch.equal(trace[:, -1], world.soft_catch_score(roll.states))
+    assert torch.allclose(trace[roll.caught], torch.ones(()))  # 1 from the catch on
+    # Before the ball enters catching range nothing scores.
+    assert (trace[~(arm.in_range(roll.states, P) | roll.caught).cummax(dim=1).values] == 0).all()
+
+
 # ----------------------------------------------------------------------------- rendering and the world
 
 

@@ -362,3 +362,27 @@ def test_killed_after_stage_one_resumes_at_stage_two(tmp_path, cache, monkeypatc
     fitted.clear()
     catching.run(cfg, run_dir, progress=False)
     assert fitted == []
+
+
+def test_auc_equals_mann_whitney_u_over_pairs():
+    from scipy.stats import mannwhitneyu
+
+    g = torch.Generator().manual_seed(0)
+    scores = torch.randn(40, generator=g).round(decimals=1)  # ties included
+    positive = torch.rand(40, generator=g) < 0.4
+    u = mannwhitneyu(scores[positive].numpy(), scores[~positive].numpy()).statistic
+    assert catching.auc(scores, positive) == pytest.approx(u / (positive.sum().item() * (~positive).sum().item()))
+    assert np.isnan(catching.auc(scores, torch.zeros(40, dtype=torch.bool)))
+
+
+def test_catch_targets_are_caught_by_t_or_the_soft_catch_trace():
+    world = tiny_world()
+    s = catching.CatchPredictorSettings(mix_babble=0.0, mix_scripted=1.0, mix_offset=0.0, mix_hold=0.0)
+    episodes = catching.exploratory_episodes(world, 8, 0, N_OBS, s)
+    assert torch.equal(catching.catch_targets(world, episodes, "caught"), episodes.caught.float())
+    soft = catching.catch_targets(world, episodes, "soft_catch")
+    assert torch.equal(soft, world.soft_catch_trace(episodes.states))
+    assert (soft[episodes.caught] == 1).all() and (soft >= episodes.caught.float()).all()
+    cfg = resolve("quick", "catching", "arm", "neural_field", overrides=['extra.catch_predictor.target="soft"'])
+    with pytest.raises(NfwmError, match="target must be one of"):
+        catching.settings(cfg)

@@ -92,6 +92,11 @@ class CatchPredictorSettings:
     """Episodes per minibatch."""
     lr: float = 1e-3
     """Peak learning rate (the run's train.lr_schedule and warmup apply)."""
+    target: Literal["caught", "soft_catch"] = "caught"
+    """What it learns to predict at each step t, from the real simulator: "caught" (the
+    paper's: 0/1, caught by t) or "soft_catch" (`arm.soft_catch_trace`: the closest approach
+    of hand and ball in catching range so far, exp(-d^2 / 2 sigma^2), 1 once caught), a
+    graded label whose gradient reaches the policy before its hand is near the ball."""
     channels: tuple = (8, 16, 16)
     """Output maps of its stride-2 convolutions."""
     feature_dim: int = 64
@@ -378,7 +383,8 @@ class LabelledViews:
     """(N, T, 1, H, W) what the catch predictor reads: v_0 the real first frame, then the
     world model's reconstruction of each frame (the real frames for the physics baseline)."""
     labels: Tensor
-    """(N, T) float 0/1: the real simulator's caught-by-t."""
+    """(N, T) float in [0, 1], from the real simulator: caught-by-t (0/1) or the soft catch
+    trace, per `catch_predictor.target`."""
 
     @property
     def motors(self) -> Tensor:
@@ -462,14 +468,34 @@ def run_stage(model, scfg: RunConfig, stage_dir: Path, make_data, device, eval_f
 
 # ------------------------------------------------------------------------------------ helpers
 
+def catch_targets(world: World, rollout: Rollout, target: str) -> Tensor:
+    """(N, T) the catch predictor's per-step targets of real episodes: caught-by-t or the soft trace."""
+    if target == "soft_catch":
+        return world.soft_catch_trace(rollout.states)
+    return rollout.caught.float()
+
+
+def auc(scores: Tensor, positive: Tensor) -> float:
+    """Area under the ROC curve of scores (N,) for the 0/1 classes `positive` (N,): the probability
+    that a random positive scores above a random negative (ties count 1/2); NaN with one class."""
+    pos, neg = scores[positive], scores[~positive]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    above = (pos[:, None] > neg[None, :]).float() + 0.5 * (pos[:, None] == neg[None, :]).float()  # (P, N)
+    return float(above.mean())
+
+
 @torch.no_grad()
-def catch_accuracy(predictor: CatchPredictor, views: Tensor, labels: Tensor, device) -> dict:
-    """Held-out accuracy of the catch predictor: every step, and caught-by-the-end (last step)."""
+def catch_accuracy(predictor: CatchPredictor, views: Tensor, caught: Tensor, targets: Tensor, device) -> dict:
+    """Held-out quality of the catch predictor against the real caught-by-t labels `caught` (N, T):
+    accuracy at every step and at the last one (caught by the end), the balanced last-step
+    accuracy, the last step's AUC (threshold-free, the measure that also fits a predictor of
+    soft targets), and the BCE against the `targets` it was trained on."""
     predictor.eval()
     logits = torch.cat([predictor(views[i:i + EVAL_BATCH].to(device)).cpu() for i in range(0, len(views), EVAL_BATCH)])
     predictor.train()
-    right = (logits > 0) == (labels > 0.5)  # (N, T)
-    final_true, final_pred = labels[:, -1] > 0.5, logits[:, -1] > 0
+    right = (logits > 0) == (caught > 0.5)  # (N, T)
+    final_true, final_pred = caught[:, -1] > 0.5, logits[:, -1] > 0
 
     def recall(cls: bool) -> float:
         of_cls = final_true == cls
@@ -477,7 +503,8 @@ def catch_accuracy(predictor: CatchPredictor, views: Tensor, labels: Tensor, dev
 
     return {"accuracy": float(right.float().mean()), "final_accuracy": float(right[:, -1].float().mean()),
             "final_balanced_accuracy": 0.5 * (recall(True) + recall(False)),
-            "bce": float(torch.nn.functional.binary_cross_entropy_with_logits(logits, labels.float()))}
+            "final_auc": auc(logits[:, -1], final_true),
+            "bce": float(torch.nn.functional.binary_cross_entropy_with_logits(logits, targets.float()))}
 
 
 def _timed(fn):
@@ -612,7 +639,7 @@ def _catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, de
     predictor = CatchPredictor(world.frame_shape, **cp_cfg.model.kwargs).to(device)
     (test, test_views), t_test = _timed(lambda: _labelled(world, cs.n_test_episodes, CATCH_TEST_SEED, n_obs, cs,
                                                           world_model, device))
-    labels = test.caught.float()
+    test_caught, test_targets = test.caught.float(), catch_targets(world, test, cs.target)
 
     def train_data() -> LabelledViews:
         rollout, views = _labelled(world, cs.n_episodes, derive_seed(cfg.seed, "catch_episodes"), n_obs, cs,
@@ -620,14 +647,15 @@ def _catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, de
         # Kept beside the checkpoint: a resumed run reports it without rebuilding the data.
         atomic_write_json(cp_dir / "data.json", {
             "n_episodes": len(rollout.frames), "catch_fraction": catch_rate(rollout),
-            "caught_fraction_of_steps": float(rollout.caught.float().mean())})
-        return LabelledViews(frames=views, labels=rollout.caught.float())
+            "caught_fraction_of_steps": float(rollout.caught.float().mean()), "target": cs.target})
+        return LabelledViews(frames=views, labels=catch_targets(world, rollout, cs.target))
 
     log, t_train = _timed(lambda: run_stage(predictor, cp_cfg, cp_dir, train_data, device,
-                                            lambda m: catch_accuracy(m, test_views, labels, device), progress))
+                                            lambda m: catch_accuracy(m, test_views, test_caught, test_targets, device),
+                                            progress))
     predictor.eval().requires_grad_(False)
     out = {"n_params": count_parameters(predictor), "final_loss": _final_loss(log),
-           "test": catch_accuracy(predictor, test_views, labels, device),
+           "test": catch_accuracy(predictor, test_views, test_caught, test_targets, device), "target": cs.target,
            "test_catch_fraction": catch_rate(test), "train_data": _read_json(cp_dir / "data.json"),
            "reads": "real frames" if physics else "world-model reconstructions", "train": log}
     return predictor, out, t_test, t_train

@@ -459,6 +459,23 @@ def terminated(state: Tensor) -> Tensor:
     return caught(state) | (state[..., BALL_Y] <= 0)
 
 
+def soft_catch_trace(states: Tensor, params: ArmParams) -> Tensor:
+    """The soft catch score so far, (B, T) in [0, 1], of a (B, T, S) trajectory: entry t is
+
+        max_{s <= t} exp(-|hand_s - ball_s|^2 / (2 sigma^2)) * [ball in catching range or caught at s],
+
+    sigma = `soft_catch_sigma_m`. Like `caught`, it never decreases; a caught ball rides
+    on the hand, so it is 1 from the catch on. The graded counterpart of caught-by-t.
+    """
+    B, T, S = states.shape
+    flat = states.reshape(B * T, S)
+    hand = joints(flat, params)[:, 2].reshape(B, T, 2)
+    d2 = ((hand - states[..., BALL_X:BALL_Y + 1]) ** 2).sum(-1)  # (B, T)
+    window = in_range(states, params) | caught(states)  # (B, T)
+    proximity = torch.exp(-d2 / (2 * params.soft_catch_sigma_m**2)) * window.to(states.dtype)  # (B, T)
+    return proximity.cummax(dim=1).values
+
+
 def soft_catch_score(states: Tensor, params: ArmParams) -> Tensor:
     """A differentiable surrogate of the catch, (B,) in [0, 1], from a (B, T, S) trajectory.
 
@@ -468,14 +485,9 @@ def soft_catch_score(states: Tensor, params: ArmParams) -> Tensor:
     episode scores 1; a miss scores by its closest approach in range, and its
     gradient pulls the hand towards the ball at that step. A hand exactly at the
     catch radius scores exp(-r^2 / (2 sigma^2)) (0.78 with the defaults).
+    It is the last entry of `soft_catch_trace`.
     """
-    B, T, S = states.shape
-    flat = states.reshape(B * T, S)
-    hand = joints(flat, params)[:, 2].reshape(B, T, 2)
-    d2 = ((hand - states[..., BALL_X:BALL_Y + 1]) ** 2).sum(-1)  # (B, T)
-    window = in_range(states, params) | caught(states)  # (B, T)
-    proximity = torch.exp(-d2 / (2 * params.soft_catch_sigma_m**2)) * window.to(states.dtype)
-    return proximity.amax(dim=1)
+    return soft_catch_trace(states, params)[:, -1]
 
 
 # ----------------------------------------------------------------------------- action sources
@@ -603,3 +615,6 @@ class ArmWorld(World):
 
     def soft_catch_score(self, states: Tensor) -> Tensor:
         return soft_catch_score(states, self.params)
+
+    def soft_catch_trace(self, states: Tensor) -> Tensor:
+        return soft_catch_trace(states, self.params)
