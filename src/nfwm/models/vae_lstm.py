@@ -90,7 +90,7 @@ class VAELSTM(WorldModel):
         latent_dim: int = 32,
         hidden_dim: int = 240,
         beta: float = 1e-3,
-        latent_loss_weight: float = 1.0,
+        latent_loss_weight: float = 0.0,
         frame_loss_weight: float = 1.0,
         vae_frames_per_sequence: int = 4,
     ):
@@ -102,6 +102,9 @@ class VAELSTM(WorldModel):
         beta: stage "vae" loss = MSE per pixel + beta * KL(q(z|x) || N(0, I)) / (H W),
             i.e. beta weighs KL nats per pixel against squared error per pixel.
         latent_loss_weight: stage "lstm": weight of MSE(predicted latent, encoder mean of the true frame).
+            0 by default: the LSTM is trained on the pixel loss alone, the loss the paper reports
+            for both models. With weight 1 the latent term (about 0.4) swamped the frame term
+            (about 0.003) and the LSTM settled near a still latent (docs/models.md).
         frame_loss_weight: stage "lstm": weight of the blind-step frame MSE through the frozen decoder
             (0 skips decoding: the cheapest stage "lstm").
         vae_frames_per_sequence: stage "vae" trains on this many frames drawn at random from each
