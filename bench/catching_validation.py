@@ -1,0 +1,146 @@
+"""How the quick preset's Experiment 2 settings were chosen: every number on validation episodes.
+
+The evaluation episodes (nfwm.data.EVAL_EPISODES_SEED) report the catch rate and are never
+used to choose a setting. These measurements deploy on `--val-seed` (default 777_777)
+start states instead, and train on their own seeds. Each prints one JSON line per
+measurement (and the settings).
+
+    # the catch predictor on a world model's reconstructions vs on real frames
+    python bench/catching_validation.py catch-predictor --world-model RUN/world_model/checkpoint.pt \
+        --episodes 1024 --steps 2000
+    # the physics baseline's policy, by the soft catch score's length scale and the batch
+    python bench/catching_validation.py physics --sigma 0.3 --batch 16 --steps 600 --every 150
+    # a policy inside a trained world model, scored by a catch predictor trained here
+    python bench/catching_validation.py policy --run RUN --target soft_catch --batch 16 --steps 300
+
+RUN is a catching run directory of `nfwm train --experiment catching --preset quick`
+(only its world_model/ stage is read; a world model alone is trained with
+`--set extra.catch_predictor.steps=1 --set extra.policy.steps=1`). The world is the quick
+preset's arm (23 x 60, dt 0.02 s, 2 substeps, 24-step episodes); the optimiser is Adam
+with 10 warmup steps and a cosine decay, gradient clip 1.0, one thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import torch
+
+from nfwm import checkpoint
+from nfwm.experiments import catching as C
+from nfwm.models import build_model
+from nfwm.models.catch_predictor import CatchPredictor
+from nfwm.models.policy import PhysicsSimulator, Policy, PolicyController, PolicyTrainer, WorldModelSimulator
+from nfwm.worlds import make_world
+
+QUICK_ARM = dict(height=23, width=60, dt_s=0.02, substeps=2, episode_steps=24)
+N_OBS = 3
+
+
+def load_world_model(path: str, world):
+    payload = checkpoint.read(path)
+    model = build_model(payload["model_name"], frame_shape=world.frame_shape, motor_dim=world.action_dim,
+                        **{k: v for k, v in payload["model_hparams"].items() if k not in ("frame_shape", "motor_dim")})
+    model.load_state_dict(payload["model_state"])
+    return model.eval().requires_grad_(False)
+
+
+def train_catch_predictor(world, views, targets, steps: int, lr: float, seed: int = 0, report=None):
+    torch.manual_seed(seed)
+    cp = CatchPredictor(world.frame_shape)
+    opt = torch.optim.Adam(cp.parameters(), lr=lr)
+    g = torch.Generator().manual_seed(seed)
+    for s in range(steps):
+        idx = torch.randint(0, len(views), (32,), generator=g)  # (32,)
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(cp(views[idx]), targets[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if report is not None and (s + 1) % 500 == 0:
+            report(s + 1, cp)
+    return cp.eval().requires_grad_(False)
+
+
+def train_policy(world, trainer: PolicyTrainer, policy: Policy, steps: int, batch: int, lr: float, every: int,
+                 val_starts, emit):
+    hold = C.hold_command(world.params)
+    starts = C.episode_starts(world, 256, 5, N_OBS)
+    opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    g = torch.Generator().manual_seed(0)
+    t0 = time.perf_counter()
+    for s in range(steps):
+        for group in opt.param_groups:
+            group["lr"] = lr * min(1.0, (s + 1) / 10) * 0.5 * (1 + math.cos(math.pi * s / steps))
+        idx = torch.randint(0, 256, (batch,), generator=g)  # (B,)
+        loss, logs = trainer.stage_loss("policy", starts.frames[idx], starts.states[idx], N_OBS)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        if (s + 1) % every == 0:
+            rate = C.catch_rate(C.deploy(world, PolicyController(policy, hold, N_OBS), val_starts))
+            emit({"step": s + 1, "seconds": round(time.perf_counter() - t0, 1), "val_catch_rate": rate,
+                  "imagined_value": round(logs["catch_value"], 4)})
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=("catch-predictor", "physics", "policy"))
+    ap.add_argument("--world-model", help="catch-predictor: a world model checkpoint")
+    ap.add_argument("--run", help="policy: a catching run directory with world_model/checkpoint.pt")
+    ap.add_argument("--episodes", type=int, default=1024, help="exploratory episodes the catch predictor trains on")
+    ap.add_argument("--cp-steps", type=int, default=2000, help="catch predictor steps (policy)")
+    ap.add_argument("--target", choices=("caught", "soft_catch"), default="soft_catch")
+    ap.add_argument("--sigma", type=float, default=0.3, help="soft_catch_sigma_m, metres")
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=3e-3)
+    ap.add_argument("--every", type=int, default=100)
+    ap.add_argument("--val-seed", type=int, default=777_777)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    world = make_world("arm", **QUICK_ARM, soft_catch_sigma_m=args.sigma)
+    settings = {k: v for k, v in vars(args).items() if v is not None}
+
+    def emit(row: dict) -> None:
+        print(json.dumps({**settings, **row}), flush=True)
+
+    cs = C.CatchPredictorSettings()
+    if args.what == "catch-predictor":
+        wm = load_world_model(args.world_model, world)
+        train, test = C.exploratory_episodes(world, args.episodes, 11, N_OBS, cs), C.exploratory_episodes(world, 256, 12, N_OBS, cs)
+        for reads, model in (("real frames", None), ("reconstructions", wm)):
+            v_train, v_test = C.views_of(model, train, N_OBS, "cpu"), C.views_of(model, test, N_OBS, "cpu")
+            y_train = C.catch_targets(world, train, args.target)
+            y_test = C.catch_targets(world, test, args.target)
+
+            def report(step, cp, reads=reads, v_test=v_test, y_test=y_test):
+                emit({"reads": reads, "step": step, **C.catch_accuracy(cp, v_test, test.caught.float(), y_test, "cpu")})
+
+            train_catch_predictor(world, v_train, y_train, args.cp_steps, 2e-3, report=report)
+        return
+
+    val_starts = C.evaluation_starts(world, 100, seed=args.val_seed)
+    hold = C.hold_command(world.params)
+    if args.what == "physics":
+        torch.manual_seed(1)
+        policy = Policy(world.frame_shape)
+        trainer = PolicyTrainer(policy, PhysicsSimulator(world), hold, world.params.episode_steps, scorer="soft_catch",
+                                soft_catch_fn=world.soft_catch_score)
+    else:
+        wm = load_world_model(f"{args.run}/world_model/checkpoint.pt", world)
+        episodes = C.exploratory_episodes(world, args.episodes, 11, N_OBS, cs)
+        cp = train_catch_predictor(world, C.views_of(wm, episodes, N_OBS, "cpu"),
+                                   C.catch_targets(world, episodes, args.target), args.cp_steps, 2e-3)
+        torch.manual_seed(1)
+        policy = Policy(world.frame_shape)
+        trainer = PolicyTrainer(policy, WorldModelSimulator(wm), hold, world.params.episode_steps, catch_predictor=cp)
+    train_policy(world, trainer, policy, args.steps, args.batch, args.lr, args.every, val_starts, emit)
+
+
+if __name__ == "__main__":
+    main()
