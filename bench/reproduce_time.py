@@ -1,0 +1,81 @@
+"""Where the time of a finished `nfwm reproduce` went: per experiment, and data / training / analysis.
+
+    python bench/reproduce_time.py runs                 # the runs directory of `make reproduce`
+    python bench/reproduce_time.py runs --wall-s 2950   # also the end-to-end time measured outside
+
+Reads `RUNS/sweep.jsonl` (the sweep's own log: start and end of every run, of the sweep)
+and each run's `metrics.json` (`wall_time_s`: the time of each phase inside the run).
+Prints one JSON object:
+
+    sweep_wall_s          first run start to sweep end (the grid, then the report)
+    per_experiment        runs, summed run time (each run's wall time in its own process,
+                          with the Python start-up), and the phases summed over its runs
+    shares                of the summed run time: data generation, training, analysis
+                          (evaluation, deployment, rollouts.npz, metrics.json) and the rest
+                          (process start-up, imports, model building)
+    report_s              sweep end minus the end of the last run (the report and figures)
+
+Phases: prediction runs record data / train / eval; catching runs record the world
+model's data and training, the catch predictor's test data (`data_catch_test`) and its
+stage (its own training data is simulated inside it and counted as training), the policy
+stage (with its real-rate evaluations) and deployment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from datetime import datetime
+from pathlib import Path
+
+DATA = {"data", "data_world_model", "data_catch_test"}
+ANALYSIS = {"eval", "deploy"}
+
+
+def _time(row: dict) -> float:
+    return datetime.fromisoformat(row["time"]).timestamp()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs")
+    ap.add_argument("--wall-s", type=float, default=None, help="end-to-end seconds measured outside (make reproduce)")
+    args = ap.parse_args()
+    runs = Path(args.runs)
+    log = [json.loads(line) for line in (runs / "sweep.jsonl").read_text().splitlines() if line.strip()]
+    starts = [r for r in log if r["event"] == "start"]
+    ends = {r["run"]: r for r in log if r["event"] == "end" and r.get("status") == "done"}
+    sweep_end = [r for r in log if r["event"] == "sweep_end"]
+    per = defaultdict(lambda: {"runs": 0, "run_s": 0.0, "phases_s": defaultdict(float)})
+    totals = defaultdict(float)
+    for key, end in ends.items():
+        exp = key.split("/")[0]
+        metrics = json.loads((runs / key / "metrics.json").read_text())
+        e = per[exp]
+        e["runs"] += 1
+        e["run_s"] += end["wall_s"]
+        totals["run"] += end["wall_s"]
+        for phase, seconds in metrics["wall_time_s"].items():
+            e["phases_s"][phase] += seconds
+            kind = "data" if phase in DATA else "analysis" if phase in ANALYSIS else "training"
+            totals[kind] += seconds
+    totals["rest"] = totals["run"] - totals["data"] - totals["training"] - totals["analysis"]
+    out = {
+        "runs_dir": str(runs),
+        "finished_runs": len(ends),
+        "sweep_wall_s": round(_time(sweep_end[-1]) - _time(starts[0]), 1) if sweep_end and starts else None,
+        "report_s": round(_time(sweep_end[-1]) - max(_time(r) for r in ends.values()), 1) if sweep_end and ends else None,
+        "end_to_end_wall_s": args.wall_s,
+        "summed_run_s": round(totals["run"], 1),
+        "shares": {k: round(totals[k] / totals["run"], 3) for k in ("data", "training", "analysis", "rest")}
+        if totals["run"] else None,
+        "per_experiment": {k: {"runs": v["runs"], "run_s": round(v["run_s"], 1),
+                               "phases_s": {p: round(s, 1) for p, s in sorted(v["phases_s"].items())}}
+                           for k, v in sorted(per.items())},
+    }
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
