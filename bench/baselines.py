@@ -46,6 +46,7 @@ import time
 from pathlib import Path
 
 import torch
+from _common import cpu_model, sync
 
 from nfwm.analysis.metrics import trivial_references
 from nfwm.config import resolve
@@ -57,20 +58,8 @@ from nfwm.training import fit, resolve_device
 WORLD = "ballistic"
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def run_config(model_name: str, args):

@@ -48,6 +48,7 @@ CHILD = r"""
 import json, resource, sys, time
 args = json.loads(sys.argv[1])
 import torch
+from _common import cpu_model
 torch.set_num_threads(args["threads"])
 from nfwm.config import resolve
 from nfwm.models import build_model, count_parameters
@@ -89,15 +90,6 @@ WORLDS = {"prediction": "ballistic", "catching": "arm"}
 STAGES = {"vae_lstm": ["vae", "lstm"]}
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def make_batch(experiment: str, preset: str, batch: int, seq_len: int, folder: str) -> dict:

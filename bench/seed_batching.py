@@ -28,6 +28,7 @@ import tempfile
 import time
 
 import torch
+from _common import cpu_model
 
 from nfwm.batched import IMPLS, fit_seeds
 from nfwm.config import resolve
@@ -37,15 +38,6 @@ from nfwm.training import fit
 from nfwm.worlds import make_world
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def setup(world_name: str, k: int, steps: int, n_train: int, device: str, threads: int):

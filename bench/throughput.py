@@ -60,6 +60,7 @@ import platform
 import time
 
 import torch
+from _common import cpu_model, sync
 
 from nfwm.config import resolve
 from nfwm.data import generate
@@ -74,20 +75,8 @@ CONFIGS = {
 }
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def field_flops(B: int, T: int, C: int, H: int, W: int, k: int, k_in: int, n_observed: int) -> dict:
