@@ -6,13 +6,14 @@
 Reads every `RUNS/prediction/WORLD/MODEL/seedK/world_model/metrics.jsonl`: the runs log
 the blind MSE on the first 64 test sequences every `train.eval_every` steps (`eval`)
 beside the training wall time so far (`wall_s`, which includes those evaluations). For
-each target, the first logged time at which a run's MSE is below it (or null). The logged MSE is on the 64-sequence probe, so a run can cross a target there
-that its final full-test MSE does not, and the times have the resolution of eval_every
-(100 steps at the quick preset): they are upper bounds. The runs of one sweep ran side by side under the same conditions (two at a
-time, one thread each), which is what makes the times comparable. The default targets:
-0.95 and 0.90 of the empty-frame MSE of the full test set, and the VAE-LSTM's median
-final test MSE. Prints one JSON object with per-seed times, medians, and each model's
-median over the neural field's.
+each target, the first logged time at which a run's MSE is below it (or null). The
+logged MSE is on the 64-sequence probe, so a run can cross a target there that its final
+full-test MSE does not, and the times have the resolution of eval_every (100 steps at
+the quick preset): they are upper bounds. The runs of one sweep ran side by side under
+the same conditions (two at a time, one thread each), which is what makes the times
+comparable. The default targets: 0.95 and 0.90 of the empty-frame MSE of the full test
+set, and the VAE-LSTM's median final test MSE. Prints one JSON object with per-seed
+times, medians, and each model's median over the neural field's.
 """
 
 from __future__ import annotations
