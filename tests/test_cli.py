@@ -91,13 +91,14 @@ def test_unknown_command_exits_2():
     assert code == 2 and "invalid choice" in err
 
 
-def test_animate_pretrained_ballistic(tmp_path):
+@pytest.mark.parametrize("name, n_frames", [("ballistic", 49), ("arm", 23)])
+def test_animate_pretrained(tmp_path, name, n_frames):
     out = tmp_path / "field.gif"
-    assert main(["animate", "--pretrained", "ballistic", "--out", str(out)]) == 0
+    assert main(["animate", "--pretrained", name, "--out", str(out)]) == 0
     import imageio.v3 as iio
 
     frames = iio.imread(out)
-    assert frames.ndim == 4 and frames.shape[0] > 10
+    assert frames.ndim == 4 and frames.shape[0] >= n_frames  # one picture per predicted frame
 
 
 def test_report_on_empty_runs_dir_names_the_gaps(tmp_path, capsys):
