@@ -13,12 +13,14 @@ Prints one JSON object:
     shares                of the summed run time: data generation, training, analysis
                           (evaluation, deployment, rollouts.npz, metrics.json) and the rest
                           (process start-up, imports, model building)
-    report_s              sweep end minus the end of the last run (the report and figures)
+    outside_sweep_s       --wall-s minus sweep_wall_s: the set-up (virtualenv, install) and the
+                          report with its figures, which run before and after the sweep
 
 Phases: prediction runs record data / train / eval; catching runs record the world
-model's data and training, the catch predictor's test data (`data_catch_test`) and its
-stage (its own training data is simulated inside it and counted as training), the policy
-stage (with its real-rate evaluations) and deployment.
+model's test data (`data_world_model`), the world-model stage, the catch predictor's test
+data (`data_catch_test`) and its stage, the policy stage (with its real-rate evaluations)
+and deployment. The training data of the world model and of the catch predictor are
+simulated inside their stages and count as training.
 """
 
 from __future__ import annotations
@@ -65,8 +67,9 @@ def main() -> None:
         "runs_dir": str(runs),
         "finished_runs": len(ends),
         "sweep_wall_s": round(_time(sweep_end[-1]) - _time(starts[0]), 1) if sweep_end and starts else None,
-        "report_s": round(_time(sweep_end[-1]) - max(_time(r) for r in ends.values()), 1) if sweep_end and ends else None,
         "end_to_end_wall_s": args.wall_s,
+        "outside_sweep_s": None if args.wall_s is None or not (sweep_end and starts)
+        else round(args.wall_s - (_time(sweep_end[-1]) - _time(starts[0])), 1),
         "summed_run_s": round(totals["run"], 1),
         "shares": {k: round(totals[k] / totals["run"], 3) for k in ("data", "training", "analysis", "rest")}
         if totals["run"] else None,
