@@ -44,11 +44,12 @@ import sys
 import tempfile
 import time
 
+from _common import cpu_model
+
 CHILD = r"""
 import json, resource, sys, time
 args = json.loads(sys.argv[1])
 import torch
-from _common import cpu_model
 torch.set_num_threads(args["threads"])
 from nfwm.config import resolve
 from nfwm.models import build_model, count_parameters
