@@ -100,6 +100,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--every", type=int, default=100)
     ap.add_argument("--val-seed", type=int, default=777_777)
+    ap.add_argument("--policy-seed", type=int, default=1, help="seed of the policy's initialisation")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -127,7 +128,7 @@ def main() -> None:
     val_starts = C.evaluation_starts(world, 100, seed=args.val_seed)
     hold = C.hold_command(world.params)
     if args.what == "physics":
-        torch.manual_seed(1)
+        torch.manual_seed(args.policy_seed)
         policy = Policy(world.frame_shape)
         trainer = PolicyTrainer(policy, PhysicsSimulator(world), hold, world.params.episode_steps, scorer="soft_catch",
                                 soft_catch_fn=world.soft_catch_score)
@@ -136,7 +137,7 @@ def main() -> None:
         episodes = C.exploratory_episodes(world, args.episodes, 11, N_OBS, cs)
         cp = train_catch_predictor(world, C.views_of(wm, episodes, N_OBS, "cpu"),
                                    C.catch_targets(world, episodes, args.target), args.cp_steps, 2e-3)
-        torch.manual_seed(1)
+        torch.manual_seed(args.policy_seed)
         policy = Policy(world.frame_shape)
         trainer = PolicyTrainer(policy, WorldModelSimulator(wm), hold, world.params.episode_steps, catch_predictor=cp)
     train_policy(world, trainer, policy, args.steps, args.batch, args.lr, args.every, val_starts, emit)
