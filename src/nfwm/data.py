@@ -69,10 +69,11 @@ def generate(world: World, n: int, steps: int, seed: int, actions: str | Callabl
             raise ValueError(f"world {world.name!r} needs actions: 'babbling' or a callable")
         r = world.simulate(batch, steps, generator, actions=acts, state=state)
         parts.append(r)
-    return _cat(parts)
+    return cat_rollouts(parts)
 
 
-def _cat(parts: list[Rollout]) -> Rollout:
+def cat_rollouts(parts: list[Rollout]) -> Rollout:
+    """Rollouts concatenated along the batch."""
     fields = {}
     for f in dataclasses.fields(Rollout):
         values = [getattr(p, f.name) for p in parts]

@@ -320,15 +320,6 @@ def ornstein_uhlenbeck(batch: int, steps: int, dim: int, time_constant_steps: fl
     return torch.stack(z, dim=1)
 
 
-def cat_rollouts(parts: list[Rollout]) -> Rollout:
-    """Rollouts concatenated along the batch."""
-    out = {}
-    for f in dataclasses.fields(Rollout):
-        values = [getattr(p, f.name) for p in parts]
-        out[f.name] = None if values[0] is None else torch.cat(values)
-    return Rollout(**out)
-
-
 def exploratory_episodes(world: World, n: int, seed: int, n_observed: int, s: CatchPredictorSettings) -> Rollout:
     """n real episodes of `episode_steps` states under the exploratory mix (labels in .caught)."""
     gen = torch.Generator().manual_seed(int(seed))
@@ -338,7 +329,7 @@ def exploratory_episodes(world: World, n: int, seed: int, n_observed: int, s: Ca
         state = world.initial_state(b, gen)
         ctrl = with_hold(ExploratoryController(world.params, b, steps, gen, s), hold, n_observed)
         parts.append(world.simulate(b, steps, gen, actions=ctrl, state=state))
-    return cat_rollouts(parts)
+    return datasets.cat_rollouts(parts)
 
 
 def episode_starts(world: World, n: int, seed: int, n_observed: int) -> "EpisodeStarts":
@@ -365,7 +356,7 @@ def deploy(world: World, controller, starts: Tensor) -> Rollout:
     for i in range(0, len(starts), EVAL_BATCH):
         s = starts[i:i + EVAL_BATCH]
         parts.append(world.simulate(len(s), world.params.episode_steps, torch.Generator(), actions=controller, state=s))
-    return cat_rollouts(parts)
+    return datasets.cat_rollouts(parts)
 
 
 def catch_rate(rollout: Rollout) -> float:
