@@ -17,17 +17,20 @@ seed's data, a skipped clip or a shared clip moves parameters by ~lr = 3e-3.
 
 from __future__ import annotations
 
+import os
+import signal
 from types import SimpleNamespace
 
 import pytest
 import torch
 
-from nfwm.batched import IMPLS, _BlindLoss, _grouped_losses, _vmap_losses, fit_seeds
+from nfwm import checkpoint
+from nfwm.batched import BATCH_CHECKPOINT, IMPLS, _BlindLoss, _grouped_losses, _vmap_losses, fit_seeds
 from nfwm.config import resolve
 from nfwm.data import generate
 from nfwm.io import NfwmError, read_jsonl
 from nfwm.models import build_model
-from nfwm.training import fit
+from nfwm.training import TrainingInterrupted, fit
 from nfwm.worlds import make_world
 
 SEEDS = (0, 1, 2)
@@ -132,3 +135,103 @@ def test_configs_must_differ_only_in_seed():
         fit_seeds([cfgs[0], other], models, datas, progress=False)
     with pytest.raises(NfwmError, match="one config, model and train_data per seed"):
         fit_seeds(cfgs, models[:1], datas, progress=False)
+
+
+# ---------------------------------------------------------------------------
+# On disk: run directories as fit writes them, a batched checkpoint, exact resume.
+
+def _signal_at(step: int, signum: int):
+    """An eval_fn that sends `signum` to this process at the given step's evaluation."""
+    calls = {"n": 0}
+
+    def eval_fn(model):
+        calls["n"] += 1
+        if calls["n"] == step:
+            os.kill(os.getpid(), signum)
+        return {"probe": float(model.readout.bias.detach())}
+
+    return eval_fn
+
+
+def _lines(run_dir):
+    drop = ("wall_s", "batch_wall_s", "time")
+    return [{k: v for k, v in r.items() if k not in drop} for r in read_jsonl(run_dir / "metrics.jsonl")]
+
+
+@pytest.fixture(scope="module")
+def batched_on_disk(tmp_path_factory):
+    """An uninterrupted batched run with run directories: (root, trained models, results)."""
+    root = tmp_path_factory.mktemp("batched")
+    cfgs, datas, models = tiny_runs(overrides=["train.eval_every=1", "train.checkpoint_every=3"])
+    results = fit_seeds(cfgs, models, datas, run_dirs=[root / f"seed{s}" for s in SEEDS], batch_dir=root / "batch",
+                        eval_fns=[lambda m: {"probe": float(m.readout.bias.detach())}] * len(SEEDS), progress=False)
+    return root, models, results
+
+
+def test_fit_seeds_writes_each_seed_as_a_finished_fit_run(batched_on_disk, alone):
+    root, models, results = batched_on_disk
+    solo_models, _ = alone
+    for k, seed in enumerate(SEEDS):
+        run_dir = root / f"seed{seed}"
+        lines = read_jsonl(run_dir / "metrics.jsonl")
+        assert [r["step"] for r in lines] == list(range(1, 9)) and all("probe" in r["eval"] for r in lines)
+        assert lines == results[k]["history"] and lines[-1]["seeds_in_batch"] == len(SEEDS)
+        assert lines[-1]["wall_s"] == pytest.approx(lines[-1]["batch_wall_s"] / len(SEEDS), abs=1e-3)
+        saved = checkpoint.read(run_dir / "checkpoint.pt")
+        assert saved["complete"] and saved["step"] == 8 and saved["config"]["seed"] == seed
+        # fit sees a finished run of the same config, and load_model gives the trained field.
+        cfgs, datas, _ = tiny_runs(overrides=["train.eval_every=1", "train.checkpoint_every=3"])
+        again = fresh_model(cfgs[k], make_world("ballistic", **cfgs[k].data.world))
+        out = fit(again, cfgs[k], run_dir, datas[k], progress=False)
+        assert out["resumed"] and out["complete"]
+        loaded = checkpoint.load_model(run_dir)
+        for name, p in loaded.named_parameters():
+            assert torch.equal(p, dict(models[k].named_parameters())[name].detach())
+            torch.testing.assert_close(p, dict(solo_models[k].named_parameters())[name].detach(), rtol=RTOL, atol=ATOL)
+    assert checkpoint.read(root / "batch" / BATCH_CHECKPOINT)["complete"]
+
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGUSR2, 143), (signal.SIGINT, 130)])
+def test_fit_seeds_signal_checkpoints_and_resumes_bit_identically(batched_on_disk, tmp_path, signum, code):
+    root, ref_models, _ = batched_on_disk
+    overrides = ["train.eval_every=1", "train.checkpoint_every=3"]
+    dirs, batch = [tmp_path / f"seed{s}" for s in SEEDS], tmp_path / "batch"
+    cfgs, datas, models = tiny_runs(overrides=overrides)
+    evals = [_signal_at(5, signum)] + [lambda m: {"probe": float(m.readout.bias.detach())}] * (len(SEEDS) - 1)
+    before = signal.getsignal(signum)
+    with pytest.raises(TrainingInterrupted) as err:
+        fit_seeds(cfgs, models, datas, run_dirs=dirs, batch_dir=batch, eval_fns=evals, progress=False)
+    assert err.value.exit_code == code and err.value.step == 5 and signal.getsignal(signum) == before
+    assert checkpoint.read(batch / BATCH_CHECKPOINT)["step"] == 5
+    assert not (dirs[0] / "checkpoint.pt").exists()  # a seed's fit checkpoint appears when the batch is done
+    # What a kill after step 6 leaves behind: lines past the checkpoint, one of them torn.
+    with open(dirs[1] / "metrics.jsonl", "a") as f:
+        f.write('{"stage": "field", "stage_index": 0, "step": 6, "loss": -1.0}\n{"stage": "fi')
+    cfgs, datas, models = tiny_runs(overrides=overrides)
+    results = fit_seeds(cfgs, models, datas, run_dirs=dirs, batch_dir=batch,
+                        eval_fns=[lambda m: {"probe": float(m.readout.bias.detach())}] * len(SEEDS), progress=False)
+    assert all(r["resumed"] for r in results)
+    for k, seed in enumerate(SEEDS):
+        for (name, p), q in zip(models[k].named_parameters(), ref_models[k].parameters()):
+            assert torch.equal(p, q), f"seed {seed} {name} differs after the resume"
+        assert _lines(dirs[k]) == _lines(root / f"seed{seed}")
+
+
+def test_fit_seeds_refuses_a_batch_checkpoint_of_other_seeds_or_config(batched_on_disk, tmp_path):
+    root, _, _ = batched_on_disk
+    overrides = ["train.eval_every=1", "train.checkpoint_every=3"]
+    batch = tmp_path / "batch"
+    batch.mkdir()
+    (batch / BATCH_CHECKPOINT).write_bytes((root / "batch" / BATCH_CHECKPOINT).read_bytes())
+    cfgs, datas, models = tiny_runs(seeds=(0, 1), overrides=overrides)
+    with pytest.raises(NfwmError, match=r"trains seeds \[0, 1, 2\], not \[0, 1\]"):
+        fit_seeds(cfgs, models, datas, run_dirs=[tmp_path / "a", tmp_path / "b"], batch_dir=batch, progress=False)
+    cfgs, datas, models = tiny_runs(overrides=overrides + ["train.lr=1e-4"])
+    with pytest.raises(NfwmError, match=r"another config \(differs in: train.lr\)"):
+        fit_seeds(cfgs, models, datas, run_dirs=[tmp_path / str(s) for s in SEEDS], batch_dir=batch, progress=False)
+    cfgs, datas, models = tiny_runs(overrides=overrides)
+    with pytest.raises(NfwmError, match="impl='vmap', not 'grouped'"):
+        fit_seeds(cfgs, models, datas, run_dirs=[tmp_path / str(s) for s in SEEDS], batch_dir=batch,
+                  impl="grouped", progress=False)
+    with pytest.raises(NfwmError, match="run_dirs and batch_dir together"):
+        fit_seeds(cfgs, models, datas, run_dirs=[tmp_path / str(s) for s in SEEDS], progress=False)

@@ -56,20 +56,33 @@ Both compute the same thing, and on the CPU they ran at the same speed within no
 change to the field's own rollout. vmap runs the field with no batching-rule fallback
 (the tests turn UserWarnings into errors).
 
-Not in this first version: checkpoints, resume, signals, metrics.jsonl, eval_fn
-and multi-stage models. A killed fit_seeds loses the whole batch, so use it for runs
-that finish without interruption (short runs, one job per sweep that is rerun from
-scratch) and fall back to `fit` otherwise. The per-seed curve is returned instead
-(`history`, the lines fit would write to metrics.jsonl, without wall-clock times
-per seed). The K seeds share the global RNG: the field draws nothing from it while
-training, so that changes nothing for it.
+On disk (`run_dirs` and `batch_dir` given, as `nfwm train --seeds` and `nfwm reproduce`
+with sweep.batch_seeds pass them): every seed's run directory is what `fit` writes,
+config.toml, metrics.jsonl (with the probe evaluations) and, once the batch is done, a
+finished checkpoint.pt in fit's format, so `fit`, `load_model`, the report and the
+figures cannot tell a batched seed from one trained alone. During training the state of
+all K seeds is one file, `batch_dir/batch_checkpoint.pt` (stacked parameters, the stacked
+Adam state, each seed's minibatch sampler, the RNG and the partial log lines), written
+atomically every checkpoint_every steps: a kill at any moment leaves the K seeds at one
+step, and a rerun resumes there and ends, on the CPU, bit for bit where an uninterrupted
+batched run ends (`tests/test_batched.py`). Signals are fit's: SIGTERM, SIGUSR2 and
+SIGINT finish the step, checkpoint and raise TrainingInterrupted (exit 143 / 130). A
+batched checkpoint only resumes the same seeds, config and impl. Without run_dirs the
+run is in memory only and returns each seed's curve (`history`).
+
+Wall time: the metrics lines and summaries give each seed `wall_s` = the batch's elapsed
+time / K (its share, so that per-seed times add up to the time spent) and the elapsed
+time itself as `batch_wall_s`. The K seeds share the global RNG: the field draws nothing
+from it while training, so that changes nothing for it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import time
+from pathlib import Path
 from typing import Optional, Sequence
 
 import torch
@@ -77,15 +90,27 @@ from torch import Tensor
 from torch.nn import functional as F
 from tqdm import tqdm
 
-from .config import RunConfig, from_dict, to_dict
-from .io import NfwmError
+from . import checkpoint
+from .config import RunConfig, config_hash, diff_keys, from_dict, save_config, to_dict
+from .io import NfwmError, append_jsonl, file_lock
 from .models.base import WorldModel, blind_mse
 from .models.neural_field import NeuralField
 from .training import (
+    CONFIG,
+    LOCK,
+    METRICS,
     BatchSampler,
+    EvalFn,
+    TrainingInterrupted,
     _Accum,
+    _evaluate,
     _plain_hparams,
+    _rng_state,
+    _seed_everything,
+    _set_rng_state,
+    _SignalGuard,
     _training_arrays,
+    _truncate_metrics,
     derive_seed,
     horizon_at,
     lr_at,
@@ -94,6 +119,7 @@ from .training import (
 
 IMPLS = ("grouped", "vmap")
 STAGE = "field"
+BATCH_CHECKPOINT = "batch_checkpoint.pt"
 
 
 # ---------------------------------------------------------------------------
@@ -217,23 +243,84 @@ def clip_grad_norm_per_seed_(params: Sequence[Tensor], max_norm: float) -> Tenso
 
 
 # ---------------------------------------------------------------------------
+# On disk: one batched checkpoint for the K seeds, and each seed's run directory as fit writes it.
+
+def _seed_adam_state(opt_state: dict, k: int) -> dict:
+    """Seed k's slice of the stacked Adam state: the state_dict its own Adam would hold."""
+    state = {i: {name: (v[k].clone() if torch.is_tensor(v) and v.ndim > 0 else v) for name, v in s.items()}
+             for i, s in opt_state["state"].items()}
+    return {"state": state, "param_groups": copy.deepcopy(opt_state["param_groups"])}
+
+
+def _check_batch_state(state: dict, path: Path, seeds: list[int], identity: dict, hashes: list[str],
+                       cfgs: Sequence[RunConfig], impl: str) -> None:
+    """Refuse a batched checkpoint of other seeds, another model, config or implementation."""
+    what = f"delete {path.parent} to train these seeds from scratch, or rerun with the seeds and config it was trained with"
+    if state.get("kind") != "batched_seeds":
+        raise NfwmError(f"checkpoint {path} is not a batched-seeds checkpoint: {what}")
+    if list(state["seeds"]) != seeds:
+        raise NfwmError(f"checkpoint {path} trains seeds {state['seeds']}, not {seeds}: {what}")
+    if state["model_name"] != identity["model_name"] or state["model_hparams"] != identity["hparams"]:
+        raise NfwmError(f"checkpoint {path} is of model {state['model_name']!r} with hparams {state['model_hparams']}, "
+                        f"not {identity['model_name']!r} with {identity['hparams']}: {what}")
+    if list(state["config_hashes"]) != hashes:
+        changed = diff_keys(state["configs"][0], to_dict(cfgs[0]))
+        raise NfwmError(f"checkpoint {path} was trained with another config (differs in: "
+                        f"{', '.join(changed) or 'unknown'}): {what}")
+    if state["impl"] != impl:
+        raise NfwmError(f"checkpoint {path} was trained with impl={state['impl']!r}, not {impl!r} (the two differ "
+                        f"at float32 rounding, so a resume must keep it): rerun with impl={state['impl']!r}")
+
+
+def _locks(stack: contextlib.ExitStack, dirs: Sequence[Path]) -> None:
+    for d in dirs:
+        d.mkdir(parents=True, exist_ok=True)
+        if not stack.enter_context(file_lock(d / LOCK)):
+            raise NfwmError(f"another process is training in {d}: wait for it, or use another run directory")
+
+
+# ---------------------------------------------------------------------------
 # The loop.
 
 def fit_seeds(cfgs: Sequence[RunConfig], models: Sequence[WorldModel], train_datas: Sequence,
-              impl: str = "vmap", progress: bool = True) -> list[dict]:
+              run_dirs: Optional[Sequence[str | Path]] = None, batch_dir: Optional[str | Path] = None,
+              eval_fns: Optional[Sequence[Optional[EvalFn]]] = None, impl: str = "vmap",
+              progress: bool = True) -> list[dict]:
     """Train models[k] on train_datas[k] with cfgs[k], all K in lockstep; returns one summary per seed.
 
     cfgs must be equal except for their seed; models K freshly built copies of one
     architecture (each initialised as the caller initialises a run for fit, e.g.
     torch.manual_seed(cfg.seed) then build_model); train_datas[k].frames (N, T, 1, H, W).
-    The models are trained in place. Each summary has fit's keys ("stages", "wall_s",
-    "complete", "eval": None, "resumed": False) plus "seed" and "history": the metrics
-    lines fit would write (every train.log_every steps: mean loss, grad_norm and
-    blind_mse over the window, lr, horizon). The wall time is the batch's, shared by all.
+    The models are trained in place.
+
+    run_dirs (K stage directories, what fit's run_dir is) and batch_dir go together.
+    With them, each run_dirs[k] gets what fit writes there: config.toml, metrics.jsonl
+    (every log_every steps, with eval_fns[k]'s results every eval_every steps) and, at the
+    end, checkpoint.pt in fit's format (so `fit`, `load_model` and resume treat it as a
+    finished fit run); batch_dir gets the batched checkpoint of all K seeds every
+    checkpoint_every steps (one file, written atomically, so a kill at any moment leaves
+    the K seeds at one step). Calling again resumes from it and, on the CPU, ends with
+    the weights of an uninterrupted batched run, bit for bit. Signals as in fit:
+    SIGTERM / SIGUSR2 / SIGINT finish the step, checkpoint and raise TrainingInterrupted.
+    Without run_dirs nothing is written and nothing can be resumed.
+
+    Each summary has fit's keys ("stages", "wall_s", "complete", "eval", "resumed") plus
+    "seed", "history" (the metrics lines) and "batch_wall_s". Wall times: the batch's
+    elapsed training time is `batch_wall_s`; a seed's `wall_s` is its share, elapsed / K,
+    so that per-seed times add up to the time spent.
     """
     cfgs = _check_runs(cfgs, models, train_datas, impl)
     cfg, t, n_obs, K = cfgs[0], cfgs[0].train, cfgs[0].data.n_observed, len(cfgs)
     seeds = [c.seed for c in cfgs]
+    if len(set(seeds)) != K:
+        raise NfwmError(f"fit_seeds trains distinct seeds, got {seeds}")
+    if (run_dirs is None) != (batch_dir is None):
+        raise NfwmError("fit_seeds takes run_dirs and batch_dir together (both, or neither for an in-memory run)")
+    if run_dirs is not None and len(run_dirs) != K:
+        raise NfwmError(f"fit_seeds needs one run directory per seed, got {len(run_dirs)} for {K} seeds")
+    if eval_fns is not None and len(eval_fns) != K:
+        raise NfwmError(f"fit_seeds needs one eval_fn (or None) per seed, got {len(eval_fns)} for {K} seeds")
+    eval_fns = list(eval_fns) if eval_fns is not None else [None] * K
     if t.threads > 0:
         torch.set_num_threads(t.threads)
     device = resolve_device(t.device)
@@ -241,6 +328,39 @@ def fit_seeds(cfgs: Sequence[RunConfig], models: Sequence[WorldModel], train_dat
     if len({tuple(f.shape) for f, _ in arrays}) != 1 or len({m is None for _, m in arrays}) != 1:
         raise NfwmError(f"fit_seeds needs train_datas of one shape, all with motors or all without, got frames "
                         f"{[tuple(f.shape) for f, _ in arrays]} and motors {[mo is not None for _, mo in arrays]}")
+    identity = dict(model_name=cfg.model.name, hparams=_plain_hparams(models[0].hparams), stages=[STAGE])
+    hashes = [config_hash(c) for c in cfgs]
+    dirs = None if run_dirs is None else [Path(d) for d in run_dirs]
+    ckpt_path = None if batch_dir is None else Path(batch_dir) / BATCH_CHECKPOINT
+
+    with contextlib.ExitStack() as stack:
+        state = None
+        if dirs is not None:
+            _locks(stack, [*dirs, Path(batch_dir)])
+            if ckpt_path.exists():
+                state = checkpoint.read(ckpt_path)
+                _check_batch_state(state, ckpt_path, seeds, identity, hashes, cfgs, impl)
+            for c, d in zip(cfgs, dirs):
+                save_config(c, d / CONFIG)
+                if state is None:
+                    (d / METRICS).unlink(missing_ok=True)  # lines of a batch killed before its first checkpoint
+                else:
+                    _truncate_metrics(d / METRICS, 0, state["step"])
+            guard = stack.enter_context(_SignalGuard())
+        else:
+            guard = None
+        if state is None:
+            _seed_everything(seeds[0])  # the field draws nothing; this only fixes the RNG a resume restores
+        else:
+            _set_rng_state(state["rng"])
+        return _train_seeds(cfgs, models, arrays, device, impl, progress, state, guard, dirs, ckpt_path,
+                            eval_fns, identity, hashes)
+
+
+def _train_seeds(cfgs, models, arrays, device, impl, progress, state, guard, dirs, ckpt_path, eval_fns,
+                 identity, hashes) -> list[dict]:
+    cfg, t, n_obs, K = cfgs[0], cfgs[0].train, cfgs[0].data.n_observed, len(cfgs)
+    seeds = [c.seed for c in cfgs]
     frames = [f.to(device) for f, _ in arrays]  # K x (N, T, 1, H, W)
     motors = None if arrays[0][1] is None else [mo.to(device) for _, mo in arrays]  # K x (N, T, M)
 
@@ -257,15 +377,80 @@ def fit_seeds(cfgs: Sequence[RunConfig], models: Sequence[WorldModel], train_dat
             return _vmap_losses(base, params, x, m)  # (K,)
         return _grouped_losses(models[0], params, x, m, n_obs)  # (K,)
 
+    def write_back() -> None:
+        with torch.no_grad():
+            for k, model in enumerate(models):
+                for name, p in model.named_parameters():
+                    p.copy_(params[name][k])
+
     opt = torch.optim.Adam(stacked, lr=t.lr)
     samplers = [BatchSampler(len(f), t.batch_size, derive_seed(s, "batches", STAGE)) for f, s in zip(frames, seeds)]
     accums = [_Accum() for _ in range(K)]
     histories: list[list[dict]] = [[] for _ in range(K)]
-    bar = tqdm(total=t.steps, desc=f"{cfg.model.name}/{STAGE} x{K} seeds", disable=not progress,
+    last_evals: list[Optional[dict]] = [None] * K
+    step, wall, saved_at = 0, 0.0, None
+    if state is not None:
+        with torch.no_grad():
+            for name, p in params.items():
+                p.copy_(state["params"][name].to(device))
+        opt.load_state_dict(state["optimizer_state"])
+        for s, st in zip(samplers, state["sampler_states"]):
+            s.load_state_dict(st)
+        accums = [_Accum(a) for a in state["log_accums"]]
+        histories, last_evals = [list(h) for h in state["histories"]], list(state["evals"])
+        step, wall, saved_at = state["step"], state["wall_s"], state["step"]
+
+    def summaries(complete: bool) -> list[dict]:
+        out = []
+        for k in range(K):
+            final = histories[k][-1]["loss"] if histories[k] else None
+            out.append({"seed": seeds[k], "stages": {STAGE: {"final_loss": final, "steps": step, "wall_s": wall / K,
+                                                            "eval": last_evals[k]}},
+                        "wall_s": wall / K, "batch_wall_s": wall, "batched_seeds": seeds, "complete": complete,
+                        "eval": last_evals[k], "resumed": state is not None, "history": histories[k]})
+        return out
+
+    def save(complete: bool) -> None:
+        checkpoint.save(ckpt_path, {
+            "kind": "batched_seeds", "seeds": seeds, "impl": impl,
+            "model_name": identity["model_name"], "model_hparams": identity["hparams"], "stages": [STAGE],
+            "configs": [to_dict(c) for c in cfgs], "config_hashes": hashes,
+            "step": step, "complete": complete,
+            "params": {name: p.detach().cpu() for name, p in params.items()},
+            "optimizer_state": opt.state_dict(), "sampler_states": [s.state_dict() for s in samplers],
+            "rng": _rng_state(), "log_accums": [a.state() for a in accums],
+            "histories": histories, "evals": last_evals, "wall_s": wall,
+        })
+
+    def finish() -> None:
+        """Each seed's checkpoint.pt in fit's format: its run directory is a finished fit run."""
+        opt_state = opt.state_dict()
+        sums = summaries(True)
+        for k, d in enumerate(dirs):
+            summary = {key: sums[k][key] for key in ("stages", "wall_s", "complete", "eval", "batch_wall_s",
+                                                      "batched_seeds")}
+            checkpoint.save(d / checkpoint.FILENAME, {
+                "model_name": identity["model_name"], "stages": [STAGE], "model_hparams": identity["hparams"],
+                "frame_shape": list(frames[k].shape[2:]), "motor_dim": 0 if motors is None else motors[k].shape[-1],
+                "config": to_dict(cfgs[k]), "config_hash": hashes[k],
+                "stage_index": 0, "stage": STAGE, "step": step, "complete": True,
+                "model_state": {n: params[n][k].detach().cpu().clone() for n in params},
+                "optimizer_state": _seed_adam_state(opt_state, k), "sampler_state": samplers[k].state_dict(),
+                "rng": _rng_state(), "log_accum": accums[k].state(),
+                "wall_s": wall / K, "stage_wall_s": wall / K, "summary": summary,
+            })
+
+    if state is not None and state["complete"]:
+        write_back()
+        if dirs is not None:
+            finish()  # again: a kill may have come between the batched checkpoint and these
+        return summaries(True)
+
+    bar = tqdm(total=t.steps, initial=step, desc=f"{cfg.model.name}/{STAGE} x{K} seeds", disable=not progress,
                dynamic_ncols=True, mininterval=0.5, leave=True)
     tic = time.perf_counter()
     try:
-        for step in range(t.steps):
+        while step < t.steps:
             lr = lr_at(step, t)
             for group in opt.param_groups:
                 group["lr"] = lr
@@ -284,30 +469,50 @@ def fit_seeds(cfgs: Sequence[RunConfig], models: Sequence[WorldModel], train_dat
                 what = "; ".join(f"seed {seeds[k]} (cfgs[{k}]): the "
                                  + (f"loss is {loss_v[k]}" if not math.isfinite(loss_v[k])
                                     else f"gradient norm is {norm_v[k]}") for k in bad)
-                raise NfwmError(f"training diverged at stage {STAGE!r} step {step + 1}: {what}; fit_seeds writes no "
-                                f"checkpoint and the models keep their initial weights; lower train.lr "
-                                f"(now {t.lr:g}){' or set train.grad_clip' if t.grad_clip == 0 else ''} and rerun")
+                kept = (f"the last good checkpoint {ckpt_path} (step {saved_at}) is kept" if saved_at is not None
+                        else "no checkpoint had been written and the models keep their initial weights")
+                raise NfwmError(f"training diverged at stage {STAGE!r} step {step + 1}: {what}; {kept}; lower "
+                                f"train.lr (now {t.lr:g}){' or set train.grad_clip' if t.grad_clip == 0 else ''} "
+                                f"and rerun")
             opt.step()
-            done = step + 1
+            step += 1
             for k in range(K):
                 accums[k].add({"loss": loss_v[k], "grad_norm": norm_v[k], "blind_mse": loss_v[k]})
-            if done % t.log_every == 0 or done == t.steps:
-                wall = time.perf_counter() - tic
+
+            eval_now = any(f is not None for f in eval_fns) and (
+                (t.eval_every > 0 and step % t.eval_every == 0) or step == t.steps)
+            if step % t.log_every == 0 or step == t.steps or eval_now:
+                toc = time.perf_counter()
+                wall, tic = wall + toc - tic, toc
+                if eval_now:
+                    write_back()
                 for k in range(K):
-                    histories[k].append({"stage": STAGE, "stage_index": 0, "step": done, **accums[k].means(),
-                                         "lr": lr, "horizon": horizon, "wall_s": round(wall, 3)})
+                    record = {"stage": STAGE, "stage_index": 0, "step": step, **accums[k].means(), "lr": lr,
+                              "horizon": horizon, "wall_s": round(wall / K, 3), "batch_wall_s": round(wall, 3),
+                              "seeds_in_batch": K, "time": round(time.time(), 3)}
                     accums[k] = _Accum()
+                    if eval_now and eval_fns[k] is not None:
+                        last_evals[k] = record["eval"] = _evaluate(eval_fns[k], models[k], device)
+                    histories[k].append(record)
+                    if dirs is not None:
+                        append_jsonl(dirs[k] / METRICS, record)
                 bar.set_postfix(loss=f"{sum(h[-1]['loss'] for h in histories) / K:.3e}", h=horizon, refresh=False)
             bar.update(1)
+
+            pending = guard is not None and guard.pending is not None
+            if dirs is not None and (step == t.steps or (t.checkpoint_every > 0 and step % t.checkpoint_every == 0)
+                                     or pending):
+                toc = time.perf_counter()
+                wall, tic = wall + toc - tic, toc
+                save(complete=step == t.steps)
+                saved_at = step
+                if pending and step < t.steps:
+                    raise TrainingInterrupted(guard.pending, ckpt_path, STAGE, step)
     finally:
         bar.close()
-    wall = time.perf_counter() - tic
-
-    with torch.no_grad():
-        for k, model in enumerate(models):
-            for name, p in model.named_parameters():
-                p.copy_(params[name][k])
-    return [{"seed": seeds[k], "stages": {STAGE: {"final_loss": histories[k][-1]["loss"], "steps": t.steps,
-                                                  "wall_s": wall, "eval": None}},
-             "wall_s": wall, "complete": True, "eval": None, "resumed": False, "history": histories[k]}
-            for k in range(K)]
+    write_back()
+    if dirs is not None:
+        finish()
+        if guard.pending is not None:  # arrived after the last step: everything is written
+            raise TrainingInterrupted(guard.pending, ckpt_path, STAGE, step)
+    return summaries(True)

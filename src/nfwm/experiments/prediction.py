@@ -70,35 +70,86 @@ def evaluate(preds: torch.Tensor, frames: torch.Tensor, n_observed: int) -> dict
     }
 
 
-def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
+def _start(cfg: RunConfig, run_dir: Path) -> torch.device:
+    """Check the run's settings, print its config and write config.toml; returns the device."""
     if cfg.extra:
         raise NfwmError(f"the prediction experiment takes no extra settings, got extra.{sorted(cfg.extra)[0]}")
-    run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     config_text = to_toml(cfg)
     print(f"# run {run_dir}\n{config_text}", flush=True)
     atomic_write_text(run_dir / "config.toml", config_text)
-    device = resolve_device(cfg.train.device)
-    t0 = time.perf_counter()
+    return resolve_device(cfg.train.device)
 
-    world, train = datasets.dataset(cfg.world, cfg.data.n_train, cfg.data.seq_len, cfg.seed, cfg.data.world)
-    _, test = datasets.dataset(cfg.world, cfg.data.n_test, cfg.data.seq_len, datasets.TEST_SEED, cfg.data.world)
-    t_data = time.perf_counter() - t0
 
+def _model(cfg: RunConfig, world, device):
     torch.manual_seed(cfg.seed)  # the model's initialisation
-    model = build_model(cfg.model.name, frame_shape=world.frame_shape, motor_dim=world.action_dim,
-                        **cfg.model.kwargs).to(device)
-    n_obs = cfg.data.n_observed
-    # The training curve's evaluation: blind MSE on the first test sequences.
-    probe = test[: min(64, cfg.data.n_test)]
+    return build_model(cfg.model.name, frame_shape=world.frame_shape, motor_dim=world.action_dim,
+                       **cfg.model.kwargs).to(device)
+
+
+def _probe_eval(test, n_obs: int, device):
+    """The training curve's evaluation: blind MSE on the first (up to 64) test sequences."""
+    probe = test[: min(64, len(test.frames))]
 
     def eval_fn(m) -> dict:
         p = predict(m, probe.frames, probe.motors, n_obs, device)
         return {"test_blind_mse": float(((p[:, n_obs - 1:] - probe.frames[:, n_obs:]) ** 2).mean())}
 
-    train_logs = fit(model, cfg, run_dir / "world_model", train, eval_fn=eval_fn, progress=progress)
-    t_train = time.perf_counter() - t0 - t_data
+    return eval_fn
 
+
+def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
+    run_dir = Path(run_dir)
+    device = _start(cfg, run_dir)
+    t0 = time.perf_counter()
+    world, train = datasets.dataset(cfg.world, cfg.data.n_train, cfg.data.seq_len, cfg.seed, cfg.data.world)
+    _, test = datasets.dataset(cfg.world, cfg.data.n_test, cfg.data.seq_len, datasets.TEST_SEED, cfg.data.world)
+    t_data = time.perf_counter() - t0
+    model = _model(cfg, world, device)
+    t1 = time.perf_counter()
+    train_logs = fit(model, cfg, run_dir / "world_model", train, eval_fn=_probe_eval(test, cfg.data.n_observed, device),
+                     progress=progress)
+    return _finish(cfg, run_dir, model, test, train_logs, t_data, time.perf_counter() - t1, device)
+
+
+def run_seeds(cfgs: list[RunConfig], run_dirs: list[str | Path], batch_dir: str | Path,
+              progress: bool = True, impl: str = "vmap") -> list[dict]:
+    """`run` for K seeds of one neural field, their training batched as one model (`nfwm.batched`).
+
+    Each run directory ends as `run` leaves it (its world_model/ a finished fit run), and
+    batch_dir holds the batched checkpoint a rerun resumes from. The configs must differ only
+    in their seed. A seed's data and training time are its share of the batch's (elapsed / K).
+    """
+    from ..batched import fit_seeds
+
+    run_dirs = [Path(d) for d in run_dirs]
+    devices = [_start(cfg, d) for cfg, d in zip(cfgs, run_dirs)]
+    cfg, device = cfgs[0], devices[0]
+    t0 = time.perf_counter()
+    trains = []
+    for c in cfgs:
+        world, train = datasets.dataset(c.world, c.data.n_train, c.data.seq_len, c.seed, c.data.world)
+        trains.append(train)
+    # The test set is one for every seed (data.TEST_SEED): generated once.
+    _, test = datasets.dataset(cfg.world, cfg.data.n_test, cfg.data.seq_len, datasets.TEST_SEED, cfg.data.world)
+    t_data = (time.perf_counter() - t0) / len(cfgs)
+    models = [_model(c, world, device) for c in cfgs]
+    eval_fn = _probe_eval(test, cfg.data.n_observed, device)
+    t1 = time.perf_counter()
+    logs = fit_seeds(cfgs, models, trains, run_dirs=[d / "world_model" for d in run_dirs], batch_dir=batch_dir,
+                     eval_fns=[eval_fn] * len(cfgs), impl=impl, progress=progress)
+    t_train = (time.perf_counter() - t1) / len(cfgs)
+    out = []
+    for c, d, model, log in zip(cfgs, run_dirs, models, logs):
+        log = {k: v for k, v in log.items() if k not in ("history", "seed")}  # the curve is in metrics.jsonl
+        out.append(_finish(c, d, model, test, log, t_data, t_train, device))
+    return out
+
+
+def _finish(cfg: RunConfig, run_dir: Path, model, test, train_logs: dict, t_data: float, t_train: float,
+            device) -> dict:
+    """Evaluate the trained model on the test set; write rollouts.npz, then metrics.json."""
+    n_obs = cfg.data.n_observed
     t1 = time.perf_counter()
     preds = predict(model, test.frames, test.motors, n_obs, device)
     result = evaluate(preds, test.frames, n_obs)
