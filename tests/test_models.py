@@ -165,7 +165,13 @@ def test_lstm_stage_leaves_the_vae_bit_identical(setting):
     assert all(torch.equal(after[k], v) for k, v in vae.items())
     assert all(p.grad is None for p in list(model.encoder.parameters()) + list(model.decoder.parameters()))
     assert any(not torch.equal(after[k], v) for k, v in lstm.items())
+    assert "blind_mse" in logs and "latent_mse" not in logs  # the latent loss is off by default
+    weighted = make("vae_lstm", setting, latent_loss_weight=1.0)
+    loss, logs = weighted.stage_loss("lstm", frames, motors, n_observed=3)
     assert set(logs) >= {"blind_mse", "latent_mse"}
+    z_true = weighted.encode(frames[:, 3:].flatten(0, 1)).unflatten(0, frames.shape[:1] + (frames.shape[1] - 3,))
+    _, z_hat = weighted.latent_rollout(frames, motors, 3)
+    assert logs["latent_mse"] == pytest.approx(float(((z_hat[:, 2:] - z_true) ** 2).mean()), rel=1e-5)
 
 
 def test_vae_stage_trains_only_the_vae():

@@ -211,7 +211,7 @@ def _grouped_losses(field: NeuralField, params: dict, x: Tensor, m: Optional[Ten
         drive = F.conv2d(F.relu(h), w_lat, padding=k_lat // 2, groups=K)  # (B, K*C, H, W)
         if t < n_in:
             drive = drive + drive_in[:, t]
-        h = h + field.dt_over_tau * (drive - h)
+        h = drive if field.dt_over_tau == 1.0 else h + field.dt_over_tau * (drive - h)  # as NeuralField.update
         if M:
             h = h * gain[:, t, :, None, None]  # (B, K*C, H, W)
         hs.append(h)

@@ -180,20 +180,24 @@ class VAELSTM(WorldModel):
         return state, self.decode(state[2])  # (B, 1, H, W)
 
     def latent_rollout(self, frames: Tensor, motors: Optional[Tensor], n_observed: int) -> tuple[Tensor, Tensor]:
-        """(true latents (B, T, Z) of every frame, predicted latents (B, T-1, Z)); z^[:, t] predicts z[:, t+1].
+        """(latents (B, n, Z) of the n = min(n_observed, T-1) observed frames, predicted latents (B, T-1, Z));
+        z^[:, t] predicts the latent of frames[:, t+1].
 
-        The encoder runs under no_grad: nothing here trains the VAE.
+        Only the observed frames are encoded: the blind steps feed back their own prediction,
+        so the later frames are never needed (encoding all 50 of them was a quarter of a
+        training step's time). The encoder runs under no_grad: nothing here trains the VAE.
         """
         B, T = frames.shape[:2]
+        n_in = min(n_observed, T - 1)
         with torch.no_grad():
-            z_true = self.encode(frames.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, Z)
+            z_seen = self.encode(frames[:, :n_in].flatten(0, 1)).unflatten(0, (B, n_in))  # (B, n_in, Z)
         state = self.init_state(B, frames.device)
         z_hat = []
         for t in range(T - 1):
-            z = z_true[:, t] if t < n_observed else state[2]  # observe, then feed back
+            z = z_seen[:, t] if t < n_in else state[2]  # observe, then feed back
             state = self.lstm_step(state, z, motors[:, t] if self.motor_dim else None)
             z_hat.append(state[2])
-        return z_true, torch.stack(z_hat, dim=1)  # (B, T, Z), (B, T-1, Z)
+        return z_seen, torch.stack(z_hat, dim=1)  # (B, n_in, Z), (B, T-1, Z)
 
     def rollout(self, frames: Tensor, motors: Optional[Tensor] = None, n_observed: int = 3,
                 return_states: bool = False):
@@ -223,11 +227,16 @@ class VAELSTM(WorldModel):
                 pick = torch.rand(B, T, device=frames.device).argsort(dim=1)[:, :k]  # (B, k) distinct steps
                 frames = frames[torch.arange(B, device=frames.device)[:, None], pick]  # (B, k, 1, H, W)
             return self.vae_loss(frames.flatten(0, 1))
-        z_true, z_hat = self.latent_rollout(frames, motors, n_observed)
+        _, z_hat = self.latent_rollout(frames, motors, n_observed)
         n = n_observed
-        latent = F.mse_loss(z_hat[:, n - 1 :], z_true[:, n:])
-        logs = {"latent_mse": latent.item()}
-        loss = self.latent_loss_weight * latent
+        loss, logs = z_hat.new_zeros(()), {}
+        if self.latent_loss_weight > 0:
+            # The encoder's mean of every blind frame: the latent targets (computed only when trained on).
+            with torch.no_grad():
+                z_true = self.encode(frames[:, n:].flatten(0, 1)).unflatten(0, (B, T - n))  # (B, T - n, Z)
+            latent = F.mse_loss(z_hat[:, n - 1:], z_true)
+            logs["latent_mse"] = latent.item()
+            loss = loss + self.latent_loss_weight * latent
         if self.frame_loss_weight > 0:
             # The frame loss flows back through the decoder to the LSTM, but with the
             # decoder's weights detached: they receive no gradient and stay frozen.
