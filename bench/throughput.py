@@ -46,6 +46,19 @@ the repeats interleaved so that the shared machine's noise falls on all alike:
                     reported and skipped
     threads         torch.set_num_threads for each of --threads (CPU; default 1 2)
 
+With --tried, three more, to measure levers against the plain step:
+
+    euler_full      the field's update as the full Euler step h + (dt/tau)(drive - h) even
+                    at dt/tau = 1, where NeuralField.update now takes h = drive: the speed-up
+                    of that kept shortcut is euler_full's time over eager's
+    fused_backward  the whole lateral recurrence as one torch.autograd.Function whose
+                    backward runs the recurrence in reverse, computing only the input
+                    gradient per step and the kernel's gradient once, as one convolution
+                    weight-gradient over all B x S maps (instead of one per step)
+    fft             the lateral convolution through the FFT (rfft2 of the zero-padded map,
+                    a C x C complex product per frequency, irfft2, crop): about 6x fewer
+                    FLOPs than the direct 7 x 7 convolution at these sizes
+
 --amp runs the step under torch.autocast with bfloat16. Timings synchronise CUDA before
 and after every step. Prints one JSON object.
 """
@@ -58,8 +71,10 @@ import math
 import os
 import platform
 import time
+import types
 
 import torch
+from torch.nn import functional as F
 from _common import cpu_model, sync
 
 from nfwm.config import resolve
@@ -115,6 +130,106 @@ def matmul_rate(n: int, repeat: int, device: torch.device, dtype: torch.dtype = 
             torch.backends.cuda.matmul.allow_tf32 = previous
 
 
+class _LateralRecurrence(torch.autograd.Function):
+    """hs[:, t] = g_t * ((1 - a) h_t + a (K * relu(h_t) + d_t)), h_0 = 0: the field's rollout states.
+
+    drive_in (B, n_in, C, H, W), gates (B, S, C) or None, weight K (C, C, k, k) -> hs (B, S, C, H, W).
+    The backward computes the kernel's gradient once over all B x S maps.
+    """
+
+    @staticmethod
+    def forward(ctx, drive_in, gates, weight, a: float, steps: int):
+        B, n_in, C, H, W = drive_in.shape
+        pad = weight.shape[-1] // 2
+        hs = drive_in.new_empty(B, steps, C, H, W)
+        pre = drive_in.new_empty(B, steps, C, H, W) if gates is not None else None
+        for t in range(steps):
+            if t == 0:  # h_0 = 0
+                new = a * drive_in[:, 0] if n_in else drive_in.new_zeros(B, C, H, W)
+            else:
+                drive = F.conv2d(F.relu(hs[:, t - 1]), weight, padding=pad)  # (B, C, H, W)
+                if t < n_in:
+                    drive += drive_in[:, t]
+                new = drive if a == 1.0 else torch.lerp(hs[:, t - 1], drive, a)
+            if gates is not None:
+                pre[:, t] = new
+                new = new * gates[:, t, :, None, None]
+            hs[:, t] = new
+        ctx.save_for_backward(hs, pre, gates, weight)
+        ctx.a, ctx.n_in = a, n_in
+        return hs
+
+    @staticmethod
+    def backward(ctx, grad_hs):
+        hs, pre, gates, weight = ctx.saved_tensors
+        a, n_in = ctx.a, ctx.n_in
+        B, S = hs.shape[:2]
+        pad = weight.shape[-1] // 2
+        u = torch.empty_like(hs)  # gradient of each step's value before gating
+        grad_gates = hs.new_empty(B, S, hs.shape[2]) if gates is not None else None
+        delta = grad_hs[:, S - 1]
+        for t in range(S - 1, -1, -1):
+            if gates is not None:
+                grad_gates[:, t] = (delta * pre[:, t]).sum((-1, -2))
+                delta = delta * gates[:, t, :, None, None]
+            u[:, t] = delta
+            if t == 0:
+                break
+            h = hs[:, t - 1]
+            back = torch.ops.aten.convolution_backward(delta, h, weight, None, [1, 1], [pad, pad], [1, 1], False,
+                                                       [0, 0], 1, [True, False, False])[0] * (h > 0)
+            delta = grad_hs[:, t - 1] + (back if a == 1.0 else (1 - a) * delta + a * back)
+        au = u if a == 1.0 else u * a
+        grad_w = None
+        if S > 1:
+            grad_w = torch.nn.grad.conv2d_weight(F.relu(hs[:, :S - 1]).flatten(0, 1), weight.shape,
+                                                 au[:, 1:].flatten(0, 1), padding=pad)
+        return au[:, :n_in], grad_gates, grad_w, None, None
+
+
+def _fused_rollout(model, frames, motors=None, n_observed=3, return_states=False):
+    """NeuralField.rollout with the recurrence as one _LateralRecurrence."""
+    B, T = frames.shape[:2]
+    n_in = min(n_observed, T - 1)
+    drive_in = model.input(frames[:, :n_in].flatten(0, 1)).unflatten(0, (B, n_in))  # (B, n_in, C, H, W)
+    gates = None
+    if model.motor_dim:
+        ones = motors.new_ones(B, T - 1, model.channels - model.motor_dim)
+        gates = torch.cat([motors[:, :T - 1], ones], dim=2)  # (B, T-1, C)
+    hs = _LateralRecurrence.apply(drive_in, gates, model.lateral.weight, model.dt_over_tau, T - 1)
+    preds = model.readout(hs.flatten(0, 1)).unflatten(0, (B, T - 1))  # (B, T-1, 1, H, W)
+    return (preds, hs) if return_states else preds
+
+
+class _FFTLateral(torch.nn.Module):
+    """The zero-padded 7 x 7 lateral convolution K computed through the FFT (same result to ~1e-6)."""
+
+    def __init__(self, conv: torch.nn.Conv2d, height: int, width: int):
+        super().__init__()
+        self.conv, self.height, self.width = conv, height, width
+
+    def forward(self, x):
+        k = self.conv.kernel_size[0]
+        p, Hp, Wp = k // 2, self.height + k - 1, self.width + k - 1
+        # conv2d is a cross-correlation: a convolution with the flipped kernel.
+        kernel = torch.fft.rfft2(self.conv.weight.flip(-1, -2), s=(Hp, Wp))  # (C_out, C_in, Hp, Wp//2+1)
+        X = torch.fft.rfft2(x, s=(Hp, Wp))  # (B, C_in, Hp, Wp//2+1)
+        Y = torch.einsum("bihw,oihw->bohw", X, kernel)  # (B, C_out, Hp, Wp//2+1)
+        return torch.fft.irfft2(Y, s=(Hp, Wp))[..., p:p + self.height, p:p + self.width]
+
+
+def _euler_full_update(model, h, drive_in, motor):
+    """NeuralField.update with the full Euler step at every dt/tau (the update before the shortcut)."""
+    drive = model.lateral(F.relu(h))
+    if drive_in is not None:
+        drive = drive + drive_in
+    h = h + model.dt_over_tau * (drive - h)
+    if model.motor_dim:
+        ones = motor.new_ones(motor.shape[0], model.channels - model.motor_dim)
+        h = h * torch.cat([motor, ones], dim=1)[:, :, None, None]
+    return h
+
+
 class Case:
     """One neural field, its batch and one way of running its training step."""
 
@@ -134,6 +249,13 @@ class Case:
         elif variant == "compile":
             torch._dynamo.reset()  # compiled CPU kernels fix their thread count when generated
             model.update = torch.compile(model.update)
+        elif variant == "euler_full":
+            model.update = types.MethodType(_euler_full_update, model)
+        elif variant == "fused_backward":
+            model.rollout = types.MethodType(_fused_rollout, model)
+        elif variant == "fft":
+            _, H, W = model.frame_shape
+            model.lateral = _FFTLateral(model.lateral, H, W)
         self.model = model
 
     def step(self) -> None:
@@ -141,6 +263,7 @@ class Case:
             loss, _ = self.model.stage_loss("field", self.frames, self.motors, self.n_observed)
         self.model.zero_grad(set_to_none=True)
         loss.backward()
+        self.loss = float(loss.detach())
 
     def timed_step(self) -> float:
         sync(self.device)
@@ -211,6 +334,8 @@ def run_config(name: str, spec: dict, variants: list[str], threads: int, repeat:
             row.update(seconds_per_step=round(t, 4), gflops=round(flops["step"] / t / 1e9, 2),
                        ratio_to_matmul=round(flops["step"] / t / 1e9 / reference_gflops, 3),
                        first_step_s=round(first[v], 3))
+            if v != "eager" and "eager" in cases:  # the same loss, or the lever is not the same computation
+                row["loss_rel_diff_vs_eager"] = float(f"{abs(cases[v].loss / cases['eager'].loss - 1):.2e}")
             if v == "compile":
                 row["compile_s"] = round(max(0.0, first[v] - times.get("eager", t)), 2)
         runs.append(row)
@@ -262,6 +387,8 @@ def main() -> None:
     parser.add_argument("--amp", action="store_true", help="bfloat16 autocast for the field's step")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile of the field's update")
     parser.add_argument("--no-channels-last", action="store_true", help="skip the channels_last variant")
+    parser.add_argument("--tried", action="store_true",
+                        help="also the levers measured against the plain step: euler_full, fused_backward, fft")
     parser.add_argument("--paper", action="store_true", help="also the paper-size arm field (45 x 120)")
     parser.add_argument("--paper-batch", type=int, default=8)
     parser.add_argument("--configs", nargs="+", choices=sorted(CONFIGS), default=None,
@@ -273,7 +400,8 @@ def main() -> None:
     device = torch.device(args.device)
     threads = args.threads or ([1, 2] if device.type == "cpu" else [torch.get_num_threads()])
     configs = args.configs or (["ballistic", "arm_quick"] + (["arm_paper"] if args.paper else []))
-    variants = ["eager"] + ([] if args.no_channels_last else ["channels_last"]) + (["compile"] if args.compile else [])
+    variants = ["eager"] + ([] if args.no_channels_last else ["channels_last"]) + (["compile"] if args.compile else []) \
+        + (["euler_full", "fused_backward", "fft"] if args.tried else [])
     n = args.matmul_n or (2048 if device.type == "cpu" else 8192)
 
     matmul = []
