@@ -18,9 +18,8 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import subprocess
-import sys
-import time
+
+from _common import run_child
 
 CHILD = r"""
 import json, resource, sys, time, torch
@@ -60,12 +59,7 @@ print(json.dumps({"seconds_per_step": min(times), "built_kib": built_kib,
 
 
 def measure(cfg: dict) -> dict:
-    t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise SystemExit(f"benchmark child failed for {cfg}:\n{proc.stderr}")
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out, wall = run_child(CHILD, cfg)
     return {**cfg, "peak_rss_mib": round(out["peak_kib"] / 1024, 1),
             "rss_before_training_mib": round(out["built_kib"] / 1024, 1),
             "seconds_per_step": round(out["seconds_per_step"], 3), "wall_s": round(wall, 1)}

@@ -39,12 +39,9 @@ import argparse
 import json
 import os
 import platform
-import subprocess
-import sys
 import tempfile
-import time
 
-from _common import cpu_model
+from _common import cpu_model, run_child
 
 CHILD = r"""
 import json, resource, sys, time
@@ -114,12 +111,7 @@ def make_batch(experiment: str, preset: str, batch: int, seq_len: int, folder: s
 
 def measure(cfg: dict, batch: dict) -> dict:
     cfg = {**cfg, "batch_file": batch["batch_file"]}
-    t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise SystemExit(f"benchmark child failed for {cfg}:\n{proc.stderr}")
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out, wall = run_child(CHILD, cfg)
     mib = {k[: -len("_kib")] + "_mib": round(out[k] / 1024, 1) for k in ("imports_kib", "built_kib", "peak_kib")}
     return {"experiment": cfg["experiment"], "world": cfg["world"], "model": cfg["model"], "stage": cfg["stage"],
             "frame": batch["frame"], "batch": batch["batch"], "seq_len": batch["seq_len"],

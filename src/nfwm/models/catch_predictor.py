@@ -50,7 +50,22 @@ class FrameEncoder(nn.Module):
         return F.relu(self.dense(self.convs(frames).flatten(1)))  # (N, feature_dim)
 
 
-class CatchPredictor(nn.Module):
+class FrameReader(nn.Module):
+    """A FrameEncoder and the hparams of a recurrent reader of frames (CatchPredictor, Policy)."""
+
+    def __init__(self, frame_shape: tuple[int, int, int], channels: Sequence[int], feature_dim: int,
+                 hidden_dim: int):
+        super().__init__()
+        if not isinstance(hidden_dim, int) or hidden_dim < 1:
+            raise ValueError(f"hidden_dim must be an integer >= 1, got {hidden_dim!r}")
+        self.encoder = FrameEncoder(frame_shape, channels, feature_dim)
+        self.frame_shape = self.encoder.frame_shape
+        self.hidden_dim = hidden_dim
+        self.hparams = dict(frame_shape=self.frame_shape, channels=list(channels), feature_dim=feature_dim,
+                            hidden_dim=hidden_dim)
+
+
+class CatchPredictor(FrameReader):
     """Per-timestep caught-by-t logits of a frame sequence: FrameEncoder, then an LSTM, then a dense readout."""
 
     name = "catch_predictor"
@@ -63,13 +78,7 @@ class CatchPredictor(nn.Module):
         feature_dim: size of the per-frame feature vector.
         hidden_dim: LSTM hidden size (the memory of what happened so far).
         """
-        super().__init__()
-        if not isinstance(hidden_dim, int) or hidden_dim < 1:
-            raise ValueError(f"hidden_dim must be an integer >= 1, got {hidden_dim!r}")
-        self.encoder = FrameEncoder(frame_shape, channels, feature_dim)
-        self.frame_shape = self.encoder.frame_shape
-        self.hparams = dict(frame_shape=self.frame_shape, channels=list(channels), feature_dim=feature_dim,
-                            hidden_dim=hidden_dim)
+        super().__init__(frame_shape, channels, feature_dim, hidden_dim)
         self.lstm = nn.LSTM(feature_dim, hidden_dim, batch_first=True)
         self.head = nn.Linear(hidden_dim, 1)
 

@@ -49,13 +49,13 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 from torch.utils.checkpoint import checkpoint
 
-from .catch_predictor import CatchPredictor, FrameEncoder
+from .catch_predictor import CatchPredictor, FrameReader
 
 SCORERS = ("catch_predictor", "soft_catch")
 OBJECTIVES = ("mean_prob", "mean_log_prob", "final_prob", "final_log_prob")
 
 
-class Policy(nn.Module):
+class Policy(FrameReader):
     """Frame -> commands, with a GRU memory. `step(state, frame) -> (state, action (B, 4))`."""
 
     name = "policy"
@@ -68,14 +68,7 @@ class Policy(nn.Module):
         feature_dim: size of the per-frame feature vector.
         hidden_dim: GRU hidden size.
         """
-        super().__init__()
-        if not isinstance(hidden_dim, int) or hidden_dim < 1:
-            raise ValueError(f"hidden_dim must be an integer >= 1, got {hidden_dim!r}")
-        self.encoder = FrameEncoder(frame_shape, channels, feature_dim)
-        self.frame_shape = self.encoder.frame_shape
-        self.hparams = dict(frame_shape=self.frame_shape, channels=list(channels), feature_dim=feature_dim,
-                            hidden_dim=hidden_dim)
-        self.hidden_dim = hidden_dim
+        super().__init__(frame_shape, channels, feature_dim, hidden_dim)
         self.gru = nn.GRUCell(feature_dim, hidden_dim)
         self.head = nn.Linear(hidden_dim, 4)
         nn.init.zeros_(self.head.bias)  # start at the middle of the command box: C = 0.5, R = 0
