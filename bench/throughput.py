@@ -31,8 +31,12 @@ the frame:
 The lateral convolution is over 99% of it (`lateral_share`). GFLOP/s = step FLOPs / seconds per step, and
 `ratio_to_matmul` divides that by the matmul rate at the same thread count (on CUDA by
 the TF32 rate when cuDNN may use TF32 for convolutions, its default; with --amp by the
-bf16 rate). `lateral_conv_forward` times the convolution K alone, S times over a
-(B, C, H, W) map, to separate the kernel's own speed from the rest of the step.
+bf16 rate). That matmul rate is the best of its measurement at the start and of one more
+matmul timed in every round of the repeats, beside the steps (`matmul_reference_gflops`
+per config and thread count): the machine may be shared and its speed drifts, and a
+reference taken only once, at a fast or a slow moment, would bias every ratio.
+`lateral_conv_forward` times the convolution K alone, S times over a (B, C, H, W) map, to
+separate the kernel's own speed from the rest of the step.
 
 Levers, each timed side by side with the plain (`eager`) step at every thread count,
 the repeats interleaved so that the shared machine's noise falls on all alike:
@@ -307,8 +311,15 @@ def make_spec(name: str, paper_batch: int) -> dict:
 
 
 def run_config(name: str, spec: dict, variants: list[str], threads: int, repeat: int, device: torch.device,
-               amp: bool, reference_gflops: float) -> tuple[list[dict], dict]:
-    """Every variant's step at one thread count, and the lateral convolution alone."""
+               amp: bool, reference_gflops: float, reference) -> tuple[list[dict], dict, float]:
+    """Every variant's step at one thread count, and the lateral convolution alone.
+
+    `reference()` times one matmul at the reference precision; it runs once in every round
+    of the repeats, beside the steps, and the best rate of all (with `reference_gflops`, the
+    rate measured at the start) is the one the ratios divide by: on a shared machine whose
+    speed drifts, a reference measured once, at another moment, can make a ratio exceed 1.
+    Returns (rows, lateral conv row, the reference used).
+    """
     torch.set_num_threads(threads)
     flops = spec["flops"]
     cases, first, failed = {}, {}, {}
@@ -324,6 +335,9 @@ def run_config(name: str, spec: dict, variants: list[str], threads: int, repeat:
     for _ in range(max(1, repeat)):
         for v, case in cases.items():
             times[v] = min(times[v], case.timed_step())
+        reference_gflops = max(reference_gflops, reference())
+    conv = {"threads": threads, **lateral_conv_rate(spec, repeat, device, amp)}
+    reference_gflops = max(reference_gflops, reference())
     runs = []
     for v in variants:
         row = {"threads": threads, "variant": v}
@@ -342,9 +356,8 @@ def run_config(name: str, spec: dict, variants: list[str], threads: int, repeat:
     cases.clear()
     if device.type == "cuda":
         torch.cuda.empty_cache()
-    conv = {"threads": threads, **lateral_conv_rate(spec, repeat, device, amp)}
     conv["ratio_to_matmul"] = round(conv["gflops"] / reference_gflops, 3)
-    return runs, conv
+    return runs, conv, reference_gflops
 
 
 def describe(name: str, spec: dict) -> dict:
@@ -423,11 +436,19 @@ def main() -> None:
     results = []
     for name in configs:
         spec = make_spec(name, args.paper_batch)
-        result = {**describe(name, spec), "runs": [], "lateral_conv_forward": []}
+        result = {**describe(name, spec), "runs": [], "lateral_conv_forward": [], "matmul_reference_gflops": {}}
         for row in matmul:
-            runs, conv = run_config(name, spec, variants, row["threads"], args.repeat, device, args.amp, row[ref_key])
+            dtype = torch.bfloat16 if ref_key == "bf16_gflops" else torch.float32
+
+            def reference():
+                torch.set_num_threads(row["threads"])
+                return matmul_rate(n, 1, device, dtype=dtype, tf32=ref_key == "tf32_gflops")
+
+            runs, conv, used = run_config(name, spec, variants, row["threads"], args.repeat, device, args.amp,
+                                          row[ref_key], reference)
             result["runs"] += runs
             result["lateral_conv_forward"].append(conv)
+            result["matmul_reference_gflops"][str(row["threads"])] = round(used, 1)
         result["speedups"] = summarise(result)
         results.append(result)
     out = {"benchmark": "throughput", "torch": torch.__version__, "threads": threads,
