@@ -169,8 +169,9 @@ def test_lstm_stage_leaves_the_vae_bit_identical(setting):
     weighted = make("vae_lstm", setting, latent_loss_weight=1.0)
     loss, logs = weighted.stage_loss("lstm", frames, motors, n_observed=3)
     assert set(logs) >= {"blind_mse", "latent_mse"}
-    z_true = weighted.encode(frames[:, 3:].flatten(0, 1)).unflatten(0, frames.shape[:1] + (frames.shape[1] - 3,))
-    _, z_hat = weighted.latent_rollout(frames, motors, 3)
+    with torch.no_grad():
+        z_true = weighted.encode(frames[:, 3:].flatten(0, 1)).unflatten(0, frames.shape[:1] + (frames.shape[1] - 3,))
+        _, z_hat = weighted.latent_rollout(frames, motors, 3)
     assert logs["latent_mse"] == pytest.approx(float(((z_hat[:, 2:] - z_true) ** 2).mean()), rel=1e-5)
 
 

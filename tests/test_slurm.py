@@ -2,10 +2,11 @@
 
 `.ci/slurm_setup.sh` installs Slurm and munge if needed (apt-get, root), writes a config
 for this host and starts the daemons. Where that is not possible the test is skipped
-with the script's reason. Two sweeps of two runs go through the Slurm executor: one with
+with the script's reason. Two sweeps go through the Slurm executor: one with
 the fake `nfwm train` of test_sweep.py, where one job is preempted (the signal Slurm
 sends before a time limit or a preemption), checkpoints, is requeued and resumes; one
-with the real `nfwm train` on a tiny config, followed by the report.
+with the real `nfwm train` on a tiny config of four runs (the field's two seeds batched in
+one job), followed by the report.
 """
 
 import json
@@ -79,7 +80,7 @@ def test_slurm_sweep_finishes_both_runs_and_resumes_a_preempted_one(tmp_path, sl
             subprocess.run(["scancel", job.split("_")[0]], capture_output=True, env=slurm_env)
     print(out)
     assert driver.returncode == 0, out
-    assert "submitted 2 run(s) as Slurm job array" in out
+    assert "submitted 2 job(s) as Slurm job array" in out
 
     runs = s["runs"]
     for seed in (0, 1):
@@ -104,7 +105,8 @@ REAL_PRESET = """
 experiments = ["prediction"]
 prediction_worlds = ["ballistic"]
 prediction_models = ["neural_field", "vae_lstm"]
-seeds = 1
+seeds = 2
+batch_seeds = ["prediction/neural_field"]
 
 [prediction.data]
 n_train = 16
@@ -129,12 +131,17 @@ def test_slurm_sweep_with_the_real_train_command_then_the_report(tmp_path, slurm
     out = subprocess.run(cmd, capture_output=True, text=True, env=slurm_env, cwd=tmp_path, timeout=150)
     assert out.returncode == 0, out.stdout + out.stderr
     for model in ("neural_field", "vae_lstm"):
-        run_dir = runs / "prediction" / "ballistic" / model / "seed0"
-        metrics = json.loads((run_dir / "metrics.json").read_text())
-        assert metrics["model"] == model and metrics["experiment"] == "prediction"
-        assert (run_dir / "rollouts.npz").stat().st_size > 0
-        assert "finished" in (run_dir / "train.log").read_text()
+        for seed in (0, 1):
+            run_dir = runs / "prediction" / "ballistic" / model / f"seed{seed}"
+            metrics = json.loads((run_dir / "metrics.json").read_text())
+            assert metrics["model"] == model and metrics["experiment"] == "prediction" and metrics["seed"] == seed
+            assert (run_dir / "rollouts.npz").stat().st_size > 0
+        assert "finished" in (runs / "prediction" / "ballistic" / model / "seed0" / "train.log").read_text()
     ends = [r for r in read_jsonl(runs / "sweep.jsonl") if r["event"] == "end"]
-    assert len(ends) == 2 and {r["status"] for r in ends} == {"done"} and all(r["slurm_job"] for r in ends)
+    assert len(ends) == 4 and {r["status"] for r in ends} == {"done"} and all(r["slurm_job"] for r in ends)
+    # The field's two seeds were one Slurm job, one batched training.
+    nf = [r for r in ends if "neural_field" in r["run"]]
+    assert len({r["slurm_job"] for r in nf}) == 1 and all(len(r["batch"]) == 2 for r in nf)
+    assert "submitted 3 job(s)" in out.stdout
     report = runs / "report" / "report.md"
     assert report.exists() and f"report: {report}" in out.stdout
