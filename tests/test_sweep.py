@@ -342,6 +342,31 @@ def test_sigterm_checkpoints_the_runs_and_a_rerun_resumes_them(setup):
         assert json.loads((setup["runs"] / key / "metrics.json").read_text())["resumed_from"] > 0
 
 
+def test_sigterm_interrupts_a_batched_job_and_a_rerun_resumes_it(setup):
+    setup["preset"].write_text(PRESET.format(seeds=2).replace("[sweep]", '[sweep]\nbatch_seeds = ["prediction/neural_field"]'))
+    setup["overrides"] += ["extra.fake_steps=100", "extra.fake_step_s=0.05"]
+    proc = subprocess.Popen(cli_command(setup, "--jobs", "1"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    deadline = time.time() + 30
+    while not calls_of(setup["calls"]) and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGTERM)
+    out = proc.communicate(timeout=60)[0]
+    assert proc.returncode == 143, out
+    batch = ["prediction/ballistic/neural_field/seed0", "prediction/ballistic/neural_field/seed1"]
+    assert [c["run"] for c in calls_of(setup["calls"])] == batch  # the first job: both seeds, one process
+    ends = {r["run"]: r for r in read_jsonl(setup["runs"] / "sweep.jsonl") if r["event"] == "end"}
+    assert set(ends) == set(batch) and {r["status"] for r in ends.values()} == {"interrupted"}
+    assert json.loads((setup["runs"] / batch[0] / "checkpoint.json").read_text())["step"] > 0
+
+    setup["overrides"][-2] = "extra.fake_steps=10"
+    result = run_sweep(setup, jobs=1)
+    assert result.returncode == 0 and set(result.statuses.values()) == {"done"}
+    for key in batch:
+        assert json.loads((setup["runs"] / key / "metrics.json").read_text())["resumed_from"] > 0
+
+
 def test_report_is_written_when_every_run_finished(setup, monkeypatch, capsys):
     import types
 
