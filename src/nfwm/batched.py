@@ -91,24 +91,25 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from . import checkpoint
-from .config import RunConfig, config_hash, diff_keys, from_dict, save_config, to_dict
-from .io import NfwmError, append_jsonl, file_lock
+from .config import RunConfig, config_hash, from_dict, save_config, to_dict
+from .io import NfwmError, append_jsonl
 from .models.base import WorldModel, blind_mse
 from .models.neural_field import NeuralField
 from .training import (
     CONFIG,
-    LOCK,
     METRICS,
     BatchSampler,
     EvalFn,
     TrainingInterrupted,
     _Accum,
+    _checkpoint_payload,
     _evaluate,
     _plain_hparams,
     _rng_state,
     _seed_everything,
     _set_rng_state,
     _SignalGuard,
+    _take_locks,
     _training_arrays,
     _truncate_metrics,
     derive_seed,
@@ -260,23 +261,12 @@ def _check_batch_state(state: dict, path: Path, seeds: list[int], identity: dict
         raise NfwmError(f"checkpoint {path} is not a batched-seeds checkpoint: {what}")
     if list(state["seeds"]) != seeds:
         raise NfwmError(f"checkpoint {path} trains seeds {state['seeds']}, not {seeds}: {what}")
-    if state["model_name"] != identity["model_name"] or state["model_hparams"] != identity["hparams"]:
-        raise NfwmError(f"checkpoint {path} is of model {state['model_name']!r} with hparams {state['model_hparams']}, "
-                        f"not {identity['model_name']!r} with {identity['hparams']}: {what}")
-    if list(state["config_hashes"]) != hashes:
-        changed = diff_keys(state["configs"][0], to_dict(cfgs[0]))
-        raise NfwmError(f"checkpoint {path} was trained with another config (differs in: "
-                        f"{', '.join(changed) or 'unknown'}): {what}")
+    for k, cfg in enumerate(cfgs):  # each seed as fit checks its own checkpoint
+        checkpoint.check_compatible({**state, "config": state["configs"][k], "config_hash": state["config_hashes"][k]},
+                                    path, config=to_dict(cfg), config_hash=hashes[k], **identity)
     if state["impl"] != impl:
         raise NfwmError(f"checkpoint {path} was trained with impl={state['impl']!r}, not {impl!r} (the two differ "
                         f"at float32 rounding, so a resume must keep it): rerun with impl={state['impl']!r}")
-
-
-def _locks(stack: contextlib.ExitStack, dirs: Sequence[Path]) -> None:
-    for d in dirs:
-        d.mkdir(parents=True, exist_ok=True)
-        if not stack.enter_context(file_lock(d / LOCK)):
-            raise NfwmError(f"another process is training in {d}: wait for it, or use another run directory")
 
 
 # ---------------------------------------------------------------------------
@@ -310,7 +300,7 @@ def fit_seeds(cfgs: Sequence[RunConfig], models: Sequence[WorldModel], train_dat
     so that per-seed times add up to the time spent.
     """
     cfgs = _check_runs(cfgs, models, train_datas, impl)
-    cfg, t, n_obs, K = cfgs[0], cfgs[0].train, cfgs[0].data.n_observed, len(cfgs)
+    cfg, t, K = cfgs[0], cfgs[0].train, len(cfgs)
     seeds = [c.seed for c in cfgs]
     if len(set(seeds)) != K:
         raise NfwmError(f"fit_seeds trains distinct seeds, got {seeds}")
@@ -336,7 +326,7 @@ def fit_seeds(cfgs: Sequence[RunConfig], models: Sequence[WorldModel], train_dat
     with contextlib.ExitStack() as stack:
         state = None
         if dirs is not None:
-            _locks(stack, [*dirs, Path(batch_dir)])
+            _take_locks(stack, [*dirs, Path(batch_dir)])
             if ckpt_path.exists():
                 state = checkpoint.read(ckpt_path)
                 _check_batch_state(state, ckpt_path, seeds, identity, hashes, cfgs, impl)
@@ -429,16 +419,12 @@ def _train_seeds(cfgs, models, arrays, device, impl, progress, state, guard, dir
         for k, d in enumerate(dirs):
             summary = {key: sums[k][key] for key in ("stages", "wall_s", "complete", "eval", "batch_wall_s",
                                                       "batched_seeds")}
-            checkpoint.save(d / checkpoint.FILENAME, {
-                "model_name": identity["model_name"], "stages": [STAGE], "model_hparams": identity["hparams"],
-                "frame_shape": list(frames[k].shape[2:]), "motor_dim": 0 if motors is None else motors[k].shape[-1],
-                "config": to_dict(cfgs[k]), "config_hash": hashes[k],
-                "stage_index": 0, "stage": STAGE, "step": step, "complete": True,
-                "model_state": {n: params[n][k].detach().cpu().clone() for n in params},
-                "optimizer_state": _seed_adam_state(opt_state, k), "sampler_state": samplers[k].state_dict(),
-                "rng": _rng_state(), "log_accum": accums[k].state(),
-                "wall_s": wall / K, "stage_wall_s": wall / K, "summary": summary,
-            })
+            checkpoint.save(d / checkpoint.FILENAME, _checkpoint_payload(
+                identity, frames[k].shape[2:], 0 if motors is None else motors[k].shape[-1], to_dict(cfgs[k]),
+                hashes[k], stage_index=0, stage=STAGE, step=step, complete=True,
+                model_state={n: params[n][k].detach().cpu().clone() for n in params},
+                optimizer_state=_seed_adam_state(opt_state, k), sampler_state=samplers[k].state_dict(),
+                log_accum=accums[k].state(), wall_s=wall / K, stage_wall_s=wall / K, summary=summary))
 
     if state is not None and state["complete"]:
         write_back()

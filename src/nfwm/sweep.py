@@ -391,6 +391,7 @@ def _end(ctx: _Context, r: _Running, rc: int, stopping: bool, extra: dict | None
     so that run times add up to the time spent, and the whole as `job_wall_s`.
     """
     wall = time.monotonic() - r.started
+    batch = {"batch": [s.key for s in r.job], "job_wall_s": round(wall, 3)} if len(r.job) > 1 else {}
     out = {}
     for spec in r.job:
         if rc == 0 and is_finished(spec.run_dir(ctx.runs_dir)):
@@ -401,7 +402,6 @@ def _end(ctx: _Context, r: _Running, rc: int, stopping: bool, extra: dict | None
             status, why = "interrupted", f"{_exit_text(rc)}, checkpointed: rerun to resume"
         else:
             status, why = "failed", _exit_text(rc)
-        batch = {"batch": [s.key for s in r.job], "job_wall_s": round(wall, 3)} if len(r.job) > 1 else {}
         ctx.log({"event": "end", "run": spec.key, "status": status, "returncode": rc,
                  "wall_s": round(wall / len(r.job), 3), "log": str(r.log_path), "host": socket.gethostname(),
                  **batch, **(extra or {})})

@@ -27,6 +27,7 @@ carrying the exit status: 143 for SIGTERM/SIGUSR2 (rerun to resume: requeue-able
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 import random
@@ -266,6 +267,29 @@ def _evaluate(eval_fn: EvalFn, model: torch.nn.Module, device: torch.device) -> 
             for k, v in out.items()}
 
 
+def _take_locks(stack: contextlib.ExitStack, run_dirs) -> None:
+    """Hold each directory's training lock for the stack's life; refuse one another process holds."""
+    for d in run_dirs:
+        d.mkdir(parents=True, exist_ok=True)
+        if not stack.enter_context(file_lock(d / LOCK)):
+            raise NfwmError(f"another process is training in {d}: wait for it, or use another run directory")
+
+
+def _checkpoint_payload(identity: dict, frame_shape, motor_dim: int, cfg_dict: dict, cfg_hash: str, *,
+                        stage_index: int, stage: str, step: int, complete: bool, model_state: dict,
+                        optimizer_state: dict, sampler_state: dict, log_accum: dict, wall_s: float,
+                        stage_wall_s: float, summary: dict) -> dict:
+    """A run's checkpoint.pt payload (the format nfwm.checkpoint documents), as fit resumes from it."""
+    return {
+        "model_name": identity["model_name"], "model_hparams": identity["hparams"], "stages": identity["stages"],
+        "frame_shape": list(frame_shape), "motor_dim": motor_dim, "config": cfg_dict, "config_hash": cfg_hash,
+        "stage_index": stage_index, "stage": stage, "step": step, "complete": complete,
+        "model_state": model_state, "optimizer_state": optimizer_state, "sampler_state": sampler_state,
+        "rng": _rng_state(), "log_accum": log_accum, "wall_s": wall_s, "stage_wall_s": stage_wall_s,
+        "summary": summary,
+    }
+
+
 def _plain_hparams(hparams) -> dict:
     """The model's hparams, checked to be plain values a checkpoint can record and compare."""
     def check(value, key):
@@ -306,9 +330,8 @@ def fit(model: torch.nn.Module, cfg: RunConfig, run_dir: str | Path, train_data,
     identity = dict(model_name=cfg.model.name, hparams=_plain_hparams(getattr(model, "hparams", {})), stages=stages)
     cfg_dict, cfg_hash = to_dict(cfg), config_hash(cfg)
 
-    with file_lock(run_dir / LOCK) as taken:
-        if not taken:
-            raise NfwmError(f"another process is training in {run_dir}: wait for it, or use another run directory")
+    with contextlib.ExitStack() as stack:
+        _take_locks(stack, [run_dir])
         state = None
         if ckpt_path.exists():
             state = checkpoint.read(ckpt_path)
@@ -414,16 +437,12 @@ def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, pr
                     if step == t.steps:
                         summary["stages"][stage]["wall_s"] = stage_wall
                         summary.update(wall_s=wall, complete=complete, eval=last_eval or summary["eval"])
-                    checkpoint.save(ckpt_path, {
-                        **{k: v for k, v in identity.items() if k != "hparams"}, "model_hparams": identity["hparams"],
-                        "frame_shape": list(frames.shape[2:]), "motor_dim": 0 if motors is None else motors.shape[-1],
-                        "config": cfg_dict, "config_hash": cfg_hash,
-                        "stage_index": si, "stage": stage, "step": step, "complete": complete,
-                        "model_state": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-                        "optimizer_state": opt.state_dict(), "sampler_state": sampler.state_dict(),
-                        "rng": _rng_state(), "log_accum": accum.state(),
-                        "wall_s": wall, "stage_wall_s": stage_wall, "summary": summary,
-                    })
+                    checkpoint.save(ckpt_path, _checkpoint_payload(
+                        identity, frames.shape[2:], 0 if motors is None else motors.shape[-1], cfg_dict, cfg_hash,
+                        stage_index=si, stage=stage, step=step, complete=complete,
+                        model_state={k: v.detach().cpu() for k, v in model.state_dict().items()},
+                        optimizer_state=opt.state_dict(), sampler_state=sampler.state_dict(),
+                        log_accum=accum.state(), wall_s=wall, stage_wall_s=stage_wall, summary=summary))
                     saved_at = (stage, step)
                     if guard.pending is not None and not complete:
                         raise TrainingInterrupted(guard.pending, ckpt_path, stage, step)
