@@ -128,7 +128,8 @@ class NeuralField(WorldModel):
         if drive_in is not None:
             drive = drive + drive_in
         # At dt/tau = 1 (both presets) the Euler step is h = drive: skipping the three
-        # elementwise passes of h + 1 * (drive - h) made a ballistic training step 10% faster.
+        # elementwise passes of h + 1 * (drive - h) made a ballistic training step 1.01-1.06x
+        # faster (bench/throughput.py --tried, docs/performance.md).
         h = drive if self.dt_over_tau == 1.0 else h + self.dt_over_tau * (drive - h)
         if self.motor_dim:
             # Gain modulation of the first M maps: one broadcast multiply by [m, 1, ..., 1].

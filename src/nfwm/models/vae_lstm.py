@@ -184,8 +184,9 @@ class VAELSTM(WorldModel):
         z^[:, t] predicts the latent of frames[:, t+1].
 
         Only the observed frames are encoded: the blind steps feed back their own prediction,
-        so the later frames are never needed (encoding all 50 of them was a quarter of a
-        training step's time). The encoder runs under no_grad: nothing here trains the VAE.
+        so the later frames are never needed (encoding all 50 of them, as this did before,
+        cost the LSTM stage 0.324 -> 0.288 s per step, docs/performance.md). The encoder runs
+        under no_grad: nothing here trains the VAE.
         """
         B, T = frames.shape[:2]
         n_in = min(n_observed, T - 1)
