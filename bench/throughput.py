@@ -35,13 +35,16 @@ bf16 rate). That matmul rate is the best of its measurement at the start and of 
 matmul timed in every round of the repeats, beside the steps (`matmul_reference_gflops`
 per config and thread count): the machine may be shared and its speed drifts, and a
 reference taken only once, at a fast or a slow moment, would bias every ratio.
-`lateral_conv_forward` times the convolution K alone, S times over a (B, C, H, W) map, to
-separate the kernel's own speed from the rest of the step.
+`lateral_conv_forward` times the convolution K alone, S times over a (B, C, H, W) map in
+the state's layout, to separate the kernel's own speed from the rest of the step.
 
 Levers, each timed side by side with the plain (`eager`) step at every thread count,
 the repeats interleaved so that the shared machine's noise falls on all alike:
 
-    channels_last   the model's weights and the field state in torch.channels_last
+    contiguous      the field state in the contiguous (NCHW) layout, where NeuralField now keeps
+                    it in channels_last on the CPU (`state_memory_format`): the speed-up of
+                    that kept layout is contiguous's time over eager's
+    channels_last_weights  the model's weights in channels_last too, beside the state
     compile         (--compile) torch.compile of NeuralField.update, the one update the
                     rollout loops over, compiled again for each thread count (compiled
                     CPU kernels fix theirs); its compile time (the first step, minus a
@@ -50,7 +53,7 @@ the repeats interleaved so that the shared machine's noise falls on all alike:
                     reported and skipped
     threads         torch.set_num_threads for each of --threads (CPU; default 1 2)
 
-With --tried, three more, to measure levers against the plain step:
+With --tried, four more, to measure levers against the plain step:
 
     euler_full      the field's update as the full Euler step h + (dt/tau)(drive - h) even
                     at dt/tau = 1, where NeuralField.update now takes h = drive: the speed-up
@@ -59,6 +62,10 @@ With --tried, three more, to measure levers against the plain step:
                     backward runs the recurrence in reverse, computing only the input
                     gradient per step and the kernel's gradient once, as one convolution
                     weight-gradient over all B x S maps (instead of one per step)
+    readout_after   the readout W_out once over all states after the loop (stacked into one
+                    (B, S, C, H, W) tensor), as NeuralField.rollout did before it read out
+                    each state inside the loop: the speed-up of that kept change is
+                    readout_after's time over eager's
     fft             the lateral convolution through the FFT (rfft2 of the zero-padded map,
                     a C x C complex product per frequency, irfft2, crop): about 6x fewer
                     FLOPs than the direct 7 x 7 convolution at these sizes
@@ -84,6 +91,7 @@ from _common import cpu_model, sync
 from nfwm.config import resolve
 from nfwm.data import generate
 from nfwm.models import build_model, count_parameters
+from nfwm.models.neural_field import state_memory_format
 from nfwm.worlds import make_world
 
 # name -> (preset, experiment, world, batch, frames); batch or frames None: the preset's.
@@ -222,6 +230,21 @@ class _FFTLateral(torch.nn.Module):
         return torch.fft.irfft2(Y, s=(Hp, Wp))[..., p:p + self.height, p:p + self.width]
 
 
+def _readout_after_rollout(model, frames, motors=None, n_observed=3, return_states=False):
+    """NeuralField.rollout with the readout once over all stacked states, after the loop (the former rollout)."""
+    B, T = model.check_inputs(frames, motors, n_observed)
+    n_in = min(n_observed, T - 1)
+    drive_in = model.input(frames[:, :n_in].flatten(0, 1)).unflatten(0, (B, n_in))  # (B, n_in, C, H, W)
+    h = model.init_state(B, frames.device)
+    hs = []
+    for t in range(T - 1):
+        h = model.update(h, drive_in[:, t] if t < n_in else None, motors[:, t] if model.motor_dim else None)
+        hs.append(h)
+    hs = torch.stack(hs, dim=1)  # (B, T-1, C, H, W)
+    preds = model.readout(hs.flatten(0, 1)).unflatten(0, (B, T - 1))  # (B, T-1, 1, H, W)
+    return (preds, hs) if return_states else preds
+
+
 def _euler_full_update(model, h, drive_in, motor):
     """NeuralField.update with the full Euler step at every dt/tau (the update before the shortcut)."""
     drive = model.lateral(F.relu(h))
@@ -245,16 +268,19 @@ class Case:
         self.frames = spec["frames"].to(device)  # (B, T, 1, H, W)
         self.motors = None if spec["motors"] is None else spec["motors"].to(device)  # (B, T, M)
         self.n_observed = spec["n_observed"]
-        if variant == "channels_last":
-            model = model.to(memory_format=torch.channels_last)
+        if variant in ("contiguous", "channels_last_weights"):
+            if variant == "channels_last_weights":
+                model = model.to(memory_format=torch.channels_last)
+            layout = torch.contiguous_format if variant == "contiguous" else torch.channels_last
             init_state = model.init_state
-            model.init_state = lambda batch, device=None: init_state(batch, device).contiguous(
-                memory_format=torch.channels_last)
+            model.init_state = lambda batch, device=None: init_state(batch, device).contiguous(memory_format=layout)
         elif variant == "compile":
             torch._dynamo.reset()  # compiled CPU kernels fix their thread count when generated
             model.update = torch.compile(model.update)
         elif variant == "euler_full":
             model.update = types.MethodType(_euler_full_update, model)
+        elif variant == "readout_after":
+            model.rollout = types.MethodType(_readout_after_rollout, model)
         elif variant == "fused_backward":
             model.rollout = types.MethodType(_fused_rollout, model)
         elif variant == "fft":
@@ -283,7 +309,7 @@ def lateral_conv_rate(spec: dict, repeat: int, device: torch.device, amp: bool) 
     C, (_, H, W) = spec["kwargs"].get("channels", 16), spec["frame_shape"]
     k = spec["kwargs"].get("kernel_size", 7)
     conv = torch.nn.Conv2d(C, C, k, padding=k // 2, bias=False).to(device)
-    x = torch.rand(B, C, H, W, device=device)
+    x = torch.rand(B, C, H, W, device=device).contiguous(memory_format=state_memory_format(device))  # the state's layout
     flops = 2 * B * (T - 1) * C * C * k * k * H * W
     best = math.inf
     with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
@@ -399,9 +425,11 @@ def main() -> None:
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     parser.add_argument("--amp", action="store_true", help="bfloat16 autocast for the field's step")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile of the field's update")
-    parser.add_argument("--no-channels-last", action="store_true", help="skip the channels_last variant")
+    parser.add_argument("--no-layouts", action="store_true",
+                        help="skip the layout variants (contiguous, channels_last_weights)")
     parser.add_argument("--tried", action="store_true",
-                        help="also the levers measured against the plain step: euler_full, fused_backward, fft")
+                        help="also the levers measured against the plain step: euler_full, readout_after, "
+                             "fused_backward, fft")
     parser.add_argument("--paper", action="store_true", help="also the paper-size arm field (45 x 120)")
     parser.add_argument("--paper-batch", type=int, default=8)
     parser.add_argument("--configs", nargs="+", choices=sorted(CONFIGS), default=None,
@@ -413,8 +441,8 @@ def main() -> None:
     device = torch.device(args.device)
     threads = args.threads or ([1, 2] if device.type == "cpu" else [torch.get_num_threads()])
     configs = args.configs or (["ballistic", "arm_quick"] + (["arm_paper"] if args.paper else []))
-    variants = ["eager"] + ([] if args.no_channels_last else ["channels_last"]) + (["compile"] if args.compile else []) \
-        + (["euler_full", "fused_backward", "fft"] if args.tried else [])
+    variants = ["eager"] + ([] if args.no_layouts else ["contiguous", "channels_last_weights"]) + (["compile"] if args.compile else []) \
+        + (["euler_full", "readout_after", "fused_backward", "fft"] if args.tried else [])
     n = args.matmul_n or (2048 if device.type == "cpu" else 8192)
 
     matmul = []

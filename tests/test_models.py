@@ -245,6 +245,33 @@ def test_rollout_equals_stepping_and_never_looks_at_blind_frames(name, setting):
     assert not torch.allclose(model.rollout(changed, motors, n_observed=3)[:, 0], preds[:, 0])
 
 
+@pytest.mark.parametrize("setting", [BALLISTIC, ARM], ids=["ballistic", "arm"])
+def test_field_state_stays_channels_last_on_the_cpu_and_the_layout_changes_nothing(setting):
+    # The CPU state is channels_last (faster oneDNN convolutions); every update must keep that
+    # layout (a silent conversion would cost a copy per step), and the predictions, states and
+    # gradients must be those of the plain contiguous layout.
+    model = make("neural_field", setting)
+    frames, motors = sample(setting, batch=2, steps=6)
+    state = model.init_state(2)
+    assert state.is_contiguous(memory_format=torch.channels_last)
+    for t in range(5):
+        state, _ = model.step(state, frames[:, t] if t < 3 else None, None if motors is None else motors[:, t])
+        assert state.is_contiguous(memory_format=torch.channels_last), t
+    preds, states = model.rollout(frames, motors, n_observed=3, return_states=True)
+    loss = blind_mse(preds, frames, 3)
+    grads = torch.autograd.grad(loss, list(model.parameters()))
+
+    plain = make("neural_field", setting)
+    init_state = plain.init_state
+    plain.init_state = lambda batch, device=None: init_state(batch, device).contiguous()
+    preds_c, states_c = plain.rollout(frames, motors, n_observed=3, return_states=True)
+    assert plain.init_state(2).is_contiguous()
+    grads_c = torch.autograd.grad(blind_mse(preds_c, frames, 3), list(plain.parameters()))
+    assert torch.allclose(preds, preds_c, atol=1e-6) and torch.allclose(states, states_c, atol=1e-6)
+    for g, g_c in zip(grads, grads_c):
+        assert torch.allclose(g, g_c, rtol=1e-4, atol=1e-7)
+
+
 @pytest.mark.parametrize("name", sorted(MODELS))
 def test_motors_reach_the_prediction(name):
     model = make(name, ARM)

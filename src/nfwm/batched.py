@@ -94,7 +94,7 @@ from . import checkpoint
 from .config import RunConfig, config_hash, from_dict, save_config, to_dict
 from .io import NfwmError, append_jsonl
 from .models.base import WorldModel, blind_mse
-from .models.neural_field import NeuralField
+from .models.neural_field import NeuralField, state_memory_format
 from .training import (
     CONFIG,
     METRICS,
@@ -207,7 +207,8 @@ def _grouped_losses(field: NeuralField, params: dict, x: Tensor, m: Optional[Ten
         ones = m.new_ones(K, B, T, C - M)
         gain = torch.cat([m, ones], dim=-1).permute(1, 2, 0, 3).flatten(2)  # (B, T, K*C)
     h = torch.zeros(B, K * C, H, W, device=x.device, dtype=x.dtype)  # (B, K*C, H, W)
-    hs = []
+    h = h.contiguous(memory_format=state_memory_format(x.device))  # as NeuralField.init_state
+    preds = []
     for t in range(T - 1):
         drive = F.conv2d(F.relu(h), w_lat, padding=k_lat // 2, groups=K)  # (B, K*C, H, W)
         if t < n_in:
@@ -215,10 +216,9 @@ def _grouped_losses(field: NeuralField, params: dict, x: Tensor, m: Optional[Ten
         h = drive if field.dt_over_tau == 1.0 else h + field.dt_over_tau * (drive - h)  # as NeuralField.update
         if M:
             h = h * gain[:, t, :, None, None]  # (B, K*C, H, W)
-        hs.append(h)
-    hs = torch.stack(hs, dim=1)  # (B, T-1, K*C, H, W)
-    preds = F.conv2d(hs.flatten(0, 1), w_out, b_out, groups=K).unflatten(0, (B, T - 1))  # (B, T-1, K, H, W)
-    preds = preds.permute(2, 0, 1, 3, 4)  # (K, B, T-1, H, W)
+        preds.append(F.conv2d(h, w_out, b_out, groups=K))  # (B, K, H, W): read out in the loop, as the field does
+    preds = torch.stack(preds, dim=2)  # (B, K, T-1, H, W)
+    preds = preds.transpose(0, 1)  # (K, B, T-1, H, W)
     err = preds[:, :, n_obs - 1:] - x[:, :, n_obs:, 0]  # (K, B, T - n_obs, H, W)
     return err.square().flatten(1).mean(dim=1)  # (K,)
 

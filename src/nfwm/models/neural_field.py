@@ -47,6 +47,16 @@ def conv_gain_bound(weight: Tensor, height: int, width: int) -> Tensor:
     return torch.linalg.matrix_norm(per_freq, ord=2).max()
 
 
+def state_memory_format(device: torch.device) -> torch.memory_format:
+    """The layout of the field's state: channels_last on the CPU, where oneDNN's convolutions run
+    faster in it (every update then keeps it: its outputs follow their input's layout).
+
+    Measured side by side (bench/throughput.py, docs/performance.md): 1.04-1.10x on a
+    ballistic training step, 1.0 on the arm's. On CUDA it is left contiguous, unmeasured.
+    """
+    return torch.channels_last if torch.device(device).type == "cpu" else torch.contiguous_format
+
+
 class NeuralField(WorldModel):
     """A C-channel neural field over the frame; the first `motor_dim` channels are motor-gated."""
 
@@ -117,7 +127,8 @@ class NeuralField(WorldModel):
 
     def init_state(self, batch: int, device=None) -> Tensor:
         _, H, W = self.frame_shape
-        return torch.zeros(batch, self.channels, H, W, device=device, dtype=self._dtype())  # (B, C, H, W)
+        h = torch.zeros(batch, self.channels, H, W, device=device, dtype=self._dtype())  # (B, C, H, W)
+        return h.contiguous(memory_format=state_memory_format(h.device))  # see state_memory_format
 
     def analysis_state(self, state: Tensor) -> Tensor:
         return state  # (B, C, H, W)
@@ -145,16 +156,20 @@ class NeuralField(WorldModel):
 
     def rollout(self, frames: Tensor, motors: Optional[Tensor] = None, n_observed: int = 3,
                 return_states: bool = False):
-        # Same protocol as WorldModel.rollout, with the input and readout convolutions
-        # batched over time: the loop then holds only the lateral convolution.
+        # Same protocol as WorldModel.rollout, with the input convolution batched over the
+        # observed frames. The readout runs inside the loop on each new state: reading out all
+        # states at once after the loop meant stacking them into one (B, T-1, C, H, W) tensor
+        # and, in the backward, convolving through strided slices of its gradient, which made
+        # a ballistic training step 1.25x slower (bench/throughput.py --tried, `readout_after`).
         B, T = self.check_inputs(frames, motors, n_observed)
         n_in = min(n_observed, T - 1)
         drive_in = self.input(frames[:, :n_in].flatten(0, 1)).unflatten(0, (B, n_in))  # (B, n_in, C, H, W)
         h = self.init_state(B, frames.device)
-        hs = []
+        preds, hs = [], []
         for t in range(T - 1):
             h = self.update(h, drive_in[:, t] if t < n_in else None, motors[:, t] if self.motor_dim else None)
-            hs.append(h)
-        hs = torch.stack(hs, dim=1)  # (B, T-1, C, H, W)
-        preds = self.readout(hs.flatten(0, 1)).unflatten(0, (B, T - 1))  # (B, T-1, 1, H, W)
-        return (preds, hs) if return_states else preds
+            preds.append(self.readout(h))  # (B, 1, H, W)
+            if return_states:
+                hs.append(h)
+        preds = torch.stack(preds, dim=1)  # (B, T-1, 1, H, W)
+        return (preds, torch.stack(hs, dim=1)) if return_states else preds  # states (B, T-1, C, H, W)
