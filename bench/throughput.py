@@ -53,7 +53,7 @@ the repeats interleaved so that the shared machine's noise falls on all alike:
                     reported and skipped
     threads         torch.set_num_threads for each of --threads (CPU; default 1 2)
 
-With --tried, four more, to measure levers against the plain step:
+With --tried, five more, to measure levers against the plain step:
 
     euler_full      the field's update as the full Euler step h + (dt/tau)(drive - h) even
                     at dt/tau = 1, where NeuralField.update now takes h = drive: the speed-up
@@ -66,6 +66,8 @@ With --tried, four more, to measure levers against the plain step:
                     (B, S, C, H, W) tensor), as NeuralField.rollout did before it read out
                     each state inside the loop: the speed-up of that kept change is
                     readout_after's time over eager's
+    former          both at once: the contiguous state and the readout after the loop, the
+                    rollout as it was before these two changes
     fft             the lateral convolution through the FFT (rfft2 of the zero-padded map,
                     a C x C complex product per frequency, irfft2, crop): about 6x fewer
                     FLOPs than the direct 7 x 7 convolution at these sizes
@@ -268,10 +270,12 @@ class Case:
         self.frames = spec["frames"].to(device)  # (B, T, 1, H, W)
         self.motors = None if spec["motors"] is None else spec["motors"].to(device)  # (B, T, M)
         self.n_observed = spec["n_observed"]
-        if variant in ("contiguous", "channels_last_weights"):
+        if variant in ("readout_after", "former"):
+            model.rollout = types.MethodType(_readout_after_rollout, model)
+        if variant in ("contiguous", "channels_last_weights", "former"):
             if variant == "channels_last_weights":
                 model = model.to(memory_format=torch.channels_last)
-            layout = torch.contiguous_format if variant == "contiguous" else torch.channels_last
+            layout = torch.channels_last if variant == "channels_last_weights" else torch.contiguous_format
             init_state = model.init_state
             model.init_state = lambda batch, device=None: init_state(batch, device).contiguous(memory_format=layout)
         elif variant == "compile":
@@ -279,8 +283,6 @@ class Case:
             model.update = torch.compile(model.update)
         elif variant == "euler_full":
             model.update = types.MethodType(_euler_full_update, model)
-        elif variant == "readout_after":
-            model.rollout = types.MethodType(_readout_after_rollout, model)
         elif variant == "fused_backward":
             model.rollout = types.MethodType(_fused_rollout, model)
         elif variant == "fft":
@@ -429,7 +431,7 @@ def main() -> None:
                         help="skip the layout variants (contiguous, channels_last_weights)")
     parser.add_argument("--tried", action="store_true",
                         help="also the levers measured against the plain step: euler_full, readout_after, "
-                             "fused_backward, fft")
+                             "former, fused_backward, fft")
     parser.add_argument("--paper", action="store_true", help="also the paper-size arm field (45 x 120)")
     parser.add_argument("--paper-batch", type=int, default=8)
     parser.add_argument("--configs", nargs="+", choices=sorted(CONFIGS), default=None,
@@ -442,7 +444,7 @@ def main() -> None:
     threads = args.threads or ([1, 2] if device.type == "cpu" else [torch.get_num_threads()])
     configs = args.configs or (["ballistic", "arm_quick"] + (["arm_paper"] if args.paper else []))
     variants = ["eager"] + ([] if args.no_layouts else ["contiguous", "channels_last_weights"]) + (["compile"] if args.compile else []) \
-        + (["euler_full", "readout_after", "fused_backward", "fft"] if args.tried else [])
+        + (["euler_full", "readout_after", "former", "fused_backward", "fft"] if args.tried else [])
     n = args.matmul_n or (2048 if device.type == "cpu" else 8192)
 
     matmul = []

@@ -51,9 +51,9 @@ Two implementations of the batched step (`impl`):
                the blind MSE of rollout), has no buffers and draws no random numbers;
                only NeuralField is tested.
 
-Both compute the same thing, and on the CPU they ran at the same speed within noise
-(`bench/seed_batching.py` measures both), so "vmap" is the default: it follows any
-change to the field's own rollout. vmap runs the field with no batching-rule fallback
+Both compute the same thing, and on the CPU they ran within 20% of each other, neither
+ahead in every measurement (`bench/seed_batching.py` measures both, docs/performance.md),
+so "vmap" is the default: it follows any change to the field's own rollout. vmap runs the field with no batching-rule fallback
 (the tests turn UserWarnings into errors).
 
 On disk (`run_dirs` and `batch_dir` given, as `nfwm train --seeds` and `nfwm reproduce`

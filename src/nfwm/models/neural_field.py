@@ -51,8 +51,9 @@ def state_memory_format(device: torch.device) -> torch.memory_format:
     """The layout of the field's state: channels_last on the CPU, where oneDNN's convolutions run
     faster in it (every update then keeps it: its outputs follow their input's layout).
 
-    Measured side by side (bench/throughput.py, docs/performance.md): 1.04-1.10x on a
-    ballistic training step, 1.0 on the arm's. On CUDA it is left contiguous, unmeasured.
+    Measured side by side (bench/throughput.py --tried, `contiguous`, docs/performance.md):
+    1.03-1.07x on a ballistic training step, neutral within noise on the arm's (0.96-1.12).
+    On CUDA it is left contiguous: unmeasured there.
     """
     return torch.channels_last if torch.device(device).type == "cpu" else torch.contiguous_format
 
@@ -160,7 +161,7 @@ class NeuralField(WorldModel):
         # observed frames. The readout runs inside the loop on each new state: reading out all
         # states at once after the loop meant stacking them into one (B, T-1, C, H, W) tensor
         # and, in the backward, convolving through strided slices of its gradient, which made
-        # a ballistic training step 1.25x slower (bench/throughput.py --tried, `readout_after`).
+        # a ballistic training step 1.14-1.49x slower (bench/throughput.py --tried, `readout_after`).
         B, T = self.check_inputs(frames, motors, n_observed)
         n_in = min(n_observed, T - 1)
         drive_in = self.input(frames[:, :n_in].flatten(0, 1)).unflatten(0, (B, n_in))  # (B, n_in, C, H, W)
