@@ -272,12 +272,14 @@ class Case:
         self.n_observed = spec["n_observed"]
         if variant in ("readout_after", "former"):
             model.rollout = types.MethodType(_readout_after_rollout, model)
-        if variant in ("contiguous", "channels_last_weights", "former"):
-            if variant == "channels_last_weights":
-                model = model.to(memory_format=torch.channels_last)
-            layout = torch.channels_last if variant == "channels_last_weights" else torch.contiguous_format
+        if variant == "channels_last_weights":
+            model = model.to(memory_format=torch.channels_last)
+        state_layout = {"contiguous": torch.contiguous_format, "former": torch.contiguous_format,
+                        "channels_last_weights": torch.channels_last}.get(variant)
+        if state_layout is not None:  # the state's layout, whatever the device's default
             init_state = model.init_state
-            model.init_state = lambda batch, device=None: init_state(batch, device).contiguous(memory_format=layout)
+            model.init_state = lambda batch, device=None: init_state(batch, device).contiguous(
+                memory_format=state_layout)
         elif variant == "compile":
             torch._dynamo.reset()  # compiled CPU kernels fix their thread count when generated
             model.update = torch.compile(model.update)

@@ -53,8 +53,8 @@ Two implementations of the batched step (`impl`):
 
 Both compute the same thing, and on the CPU they ran within 20% of each other, neither
 ahead in every measurement (`bench/seed_batching.py` measures both, docs/performance.md),
-so "vmap" is the default: it follows any change to the field's own rollout. vmap runs the field with no batching-rule fallback
-(the tests turn UserWarnings into errors).
+so "vmap" is the default: it follows any change to the field's own rollout. vmap runs
+the field with no batching-rule fallback (the tests turn UserWarnings into errors).
 
 On disk (`run_dirs` and `batch_dir` given, as `nfwm train --seeds` and `nfwm reproduce`
 with sweep.batch_seeds pass them): every seed's run directory is what `fit` writes,
