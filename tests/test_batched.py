@@ -41,6 +41,9 @@ OVERRIDES = [
     "train.horizon_start=2", "train.horizon_ramp_steps=5",
     "train.log_every=1", "train.checkpoint_every=0", "train.eval_every=0", "train.device=cpu",
     "model.kwargs.channels=4",
+    # Equal to float tolerance is a float32 statement: in bfloat16 the grouped and the per-seed
+    # convolutions round differently (the quick preset's "auto" takes bfloat16 on AMX CPUs).
+    "train.precision=float32",
 ]
 
 

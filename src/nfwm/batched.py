@@ -112,10 +112,12 @@ from .training import (
     _take_locks,
     _training_arrays,
     _truncate_metrics,
+    autocast,
     derive_seed,
     horizon_at,
     lr_at,
     resolve_device,
+    resolve_precision,
 )
 
 IMPLS = ("grouped", "vmap")
@@ -379,6 +381,8 @@ def _train_seeds(cfgs, models, arrays, device, impl, progress, state, guard, dir
     histories: list[list[dict]] = [[] for _ in range(K)]
     last_evals: list[Optional[dict]] = [None] * K
     step, wall, saved_at = 0, 0.0, None
+    # As in fit: resolved when the batch begins and kept in its checkpoint.
+    precision = resolve_precision(t.precision, device) if state is None else state.get("precision", "float32")
     if state is not None:
         with torch.no_grad():
             for name, p in params.items():
@@ -397,7 +401,8 @@ def _train_seeds(cfgs, models, arrays, device, impl, progress, state, guard, dir
             out.append({"seed": seeds[k], "stages": {STAGE: {"final_loss": final, "steps": step, "wall_s": wall / K,
                                                             "eval": last_evals[k]}},
                         "wall_s": wall / K, "batch_wall_s": wall, "batched_seeds": seeds, "complete": complete,
-                        "eval": last_evals[k], "resumed": state is not None, "history": histories[k]})
+                        "eval": last_evals[k], "resumed": state is not None, "history": histories[k],
+                        "precision": precision})
         return out
 
     def save(complete: bool) -> None:
@@ -409,7 +414,7 @@ def _train_seeds(cfgs, models, arrays, device, impl, progress, state, guard, dir
             "params": {name: p.detach().cpu() for name, p in params.items()},
             "optimizer_state": opt.state_dict(), "sampler_states": [s.state_dict() for s in samplers],
             "rng": _rng_state(), "log_accums": [a.state() for a in accums],
-            "histories": histories, "evals": last_evals, "wall_s": wall,
+            "histories": histories, "evals": last_evals, "wall_s": wall, "precision": precision,
         })
 
     def finish() -> None:
@@ -418,7 +423,7 @@ def _train_seeds(cfgs, models, arrays, device, impl, progress, state, guard, dir
         sums = summaries(True)
         for k, d in enumerate(dirs):
             summary = {key: sums[k][key] for key in ("stages", "wall_s", "complete", "eval", "batch_wall_s",
-                                                      "batched_seeds")}
+                                                      "batched_seeds", "precision")}
             checkpoint.save(d / checkpoint.FILENAME, _checkpoint_payload(
                 identity, frames[k].shape[2:], 0 if motors is None else motors[k].shape[-1], to_dict(cfgs[k]),
                 hashes[k], stage_index=0, stage=STAGE, step=step, complete=True,
@@ -445,7 +450,8 @@ def _train_seeds(cfgs, models, arrays, device, impl, progress, state, guard, dir
             L = n_obs + horizon
             x = torch.stack([f[i, :L] for f, i in zip(frames, idx)])  # (K, B, L, 1, H, W)
             m = None if motors is None else torch.stack([mo[i, :L] for mo, i in zip(motors, idx)])  # (K, B, L, M)
-            losses = batched_loss(x, m)  # (K,)
+            with autocast(device, precision):
+                losses = batched_loss(x, m)  # (K,)
             opt.zero_grad(set_to_none=True)
             losses.sum().backward()  # seed k's parameters appear only in losses[k]
             norms = clip_grad_norm_per_seed_(stacked, t.grad_clip if t.grad_clip > 0 else math.inf)  # (K,)

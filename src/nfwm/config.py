@@ -98,6 +98,12 @@ class TrainConfig:
     """Where to train: "auto" takes CUDA when available."""
     threads: int = 0
     """torch.set_num_threads for the run (0 = leave torch's default)."""
+    precision: Literal["auto", "float32", "bfloat16"] = "float32"
+    """The training step's arithmetic: "bfloat16" runs its forward under torch.autocast (the
+    convolutions and matmuls in bfloat16; the weights, the optimiser and the loss stay float32);
+    "auto" takes bfloat16 on a CPU with AMX tiles, where a field's step measured 3-4x faster,
+    and float32 elsewhere (bfloat16 measured 0.7x without AMX, 0.08x on AVX2; unmeasured on
+    CUDA). Evaluation always runs in float32. A resumed run keeps the precision it began with."""
 
 
 @dataclass
@@ -475,6 +481,8 @@ def config_hash(cfg: RunConfig) -> str:
         else:
             for k in keys:
                 d[section].pop(k, None)
+    if d["train"].get("precision") == "float32":
+        del d["train"]["precision"]  # the arithmetic before the key existed: those checkpoints still resume
     text = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=True)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 

@@ -85,6 +85,33 @@ def resolve_device(name: str) -> torch.device:
     raise NfwmError(f"train.device={name!r} is invalid: must be one of 'auto', 'cpu', 'cuda'")
 
 
+def cpu_has_amx() -> bool:
+    """Whether this CPU has AMX tiles (Intel Sapphire Rapids and later), which run bfloat16 matrix work."""
+    try:
+        return bool(torch.cpu._is_amx_tile_supported())
+    except (AttributeError, RuntimeError):  # an older torch, or a CPU torch cannot query
+        return False
+
+
+def resolve_precision(name: str, device: torch.device) -> str:
+    """train.precision -> "float32" or "bfloat16" on `device`; "auto" takes bfloat16 only where it measured faster.
+
+    bench/precision.py, one thread, a training step of the quick preset's models: bfloat16 autocast
+    against float32 with AMX 3-4x faster for the fields; without AMX oneDNN emulates it, 0.7x
+    (AVX512-BF16) to 0.08x (AVX2), so "auto" stays float32 there. CUDA: unmeasured, float32.
+    """
+    if name == "auto":
+        return "bfloat16" if device.type == "cpu" and cpu_has_amx() else "float32"
+    if name in ("float32", "bfloat16"):
+        return name
+    raise NfwmError(f"train.precision={name!r} is invalid: must be one of 'auto', 'float32', 'bfloat16'")
+
+
+def autocast(device: torch.device, precision: str):
+    """The context a training step's forward runs in: bfloat16 autocast, or nothing for float32."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
+
+
 def derive_seed(seed: int, *tags: str) -> int:
     """A 63-bit seed for one purpose (`tags`) of a run, independent across purposes."""
     text = ":".join([str(seed), *tags]).encode("utf-8")
@@ -361,6 +388,9 @@ def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, pr
            ckpt_path, metrics_path, identity, cfg_dict, cfg_hash) -> dict:
     t, n_obs = cfg.train, cfg.data.n_observed
     summary = dict(state["summary"]) if state else {"stages": {}, "wall_s": 0.0, "complete": False, "eval": None}
+    # Resolved once, when the run begins, and kept in its checkpoint: a run resumed on another
+    # machine goes on in the arithmetic it began with (checkpoints from before this key: float32).
+    precision = summary.setdefault("precision", "float32" if state else resolve_precision(t.precision, device))
     wall = state["wall_s"] if state else 0.0
     first, saved_at = 0, None  # saved_at: (stage, step) of the checkpoint on disk
     if state is not None:
@@ -396,7 +426,8 @@ def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, pr
                 idx = sampler.next()  # (B,)
                 x = frames[idx.to(device), : n_obs + horizon]  # (B, n_obs + horizon, C, H, W)
                 m = None if motors is None else motors[idx.to(device), : n_obs + horizon]  # (B, n_obs + horizon, M)
-                loss, logs = model.stage_loss(stage, x, m, n_obs)
+                with autocast(device, precision):
+                    loss, logs = model.stage_loss(stage, x, m, n_obs)
                 if not isinstance(loss, torch.Tensor) or loss.ndim != 0:
                     raise NfwmError(f"model.stage_loss({stage!r}) must return a scalar tensor loss")
                 opt.zero_grad(set_to_none=True)

@@ -124,8 +124,10 @@ class PhysicsSimulator:
         return states[:, 0]  # (B, S) the real start state
 
     def step(self, sim_state: Tensor, t: int, action: Tensor, n_observed: int):
-        sim_state = self.world.step(sim_state, action)  # (B, S)
-        return sim_state, self.world.render(sim_state), sim_state
+        # The true physics stays float32 under a bfloat16 training step (train.precision).
+        with torch.autocast(sim_state.device.type, enabled=False):
+            sim_state = self.world.step(sim_state, action)  # (B, S)
+            return sim_state, self.world.render(sim_state), sim_state
 
 
 def imagine(policy: Policy, simulator, frames: Tensor, states: Tensor, hold: Tensor, n_observed: int,
@@ -153,7 +155,9 @@ def imagine(policy: Policy, simulator, frames: Tensor, states: Tensor, hold: Ten
         views, actions, raws, sim_states = [], [], [], []
         for t in range(t0, t1):
             p, raw = policy.step_raw(p, v)
-            a = policy.squash(raw)
+            # The simulators take commands in the frames' dtype, whatever precision the policy's
+            # layers ran in (a bfloat16 autocast step makes them bfloat16: train.precision).
+            a = policy.squash(raw).to(frames.dtype)
             if t < n_observed - 1:
                 # The observed frames were made by the hold command, not by the policy.
                 a, raw = hold, torch.zeros_like(raw)

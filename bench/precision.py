@@ -1,0 +1,195 @@
+"""bfloat16 autocast against float32: seconds per training step of every job `make reproduce` trains.
+
+    python bench/precision.py                         # every job, one thread, 3 repeats
+    python bench/precision.py --jobs prediction/neural_field policy/neural_field --repeat 5
+    ONEDNN_MAX_CPU_ISA=AVX512_CORE_BF16 python bench/precision.py   # as on a CPU without AMX
+    ONEDNN_MAX_CPU_ISA=AVX2 python bench/precision.py                # as on an AVX2 laptop
+
+One process. For each job, two copies of its model with the same initialisation take
+optimiser steps side by side, one in float32 and one under `torch.autocast(dtype=bfloat16)`
+(`train.precision = "bfloat16"`): `stage_loss` in the precision, backward, gradient
+clipping and the Adam step, exactly what `nfwm.training.fit` does per step, on the
+stage's parameters only. After one warm-up step each, `--repeat` rounds alternate the
+two, so the shared machine's drift falls on both alike; the best time of each is kept.
+`speedup` is float32's time over bfloat16's; `first_loss_rel_diff` compares the two
+losses of the first step, computed from the same weights on the same batch.
+
+The jobs, at the quick preset's sizes (nfwm.config.resolve("quick", ...)):
+
+    prediction/neural_field   the ballistic field, batch 16 x 50 frames, all 47 blind steps
+    prediction/vae_lstm       its two stages: vae (16 frames of each sequence), lstm
+    prediction/conv_lstm      the spatial recurrent baseline (not in the quick grid)
+    catching/neural_field     the arm field (32 channels, 23 x 60), batch 8 x 24 frames
+    catching/vae_lstm         the arm VAE-LSTM, both stages
+    catch_predictor           on real exploratory episodes, batch 32 x 24 frames
+    policy/physics            through the differentiable simulator, scored by soft_catch
+    policy/neural_field       through a frozen arm field and a frozen catch predictor, batch 16
+    policy/vae_lstm           through a frozen arm VAE-LSTM and a frozen catch predictor
+
+The frozen modules of a policy job are freshly initialised (their weights do not change
+the cost of a step). `cpu_has_amx` reports `nfwm.training.cpu_has_amx()`, which
+`train.precision = "auto"` reads. Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import platform
+import time
+
+import torch
+from _common import cpu_model, sync
+
+from nfwm import data as datasets
+from nfwm.config import resolve
+from nfwm.experiments import catching
+from nfwm.models import build_model
+from nfwm.models.catch_predictor import CatchPredictor
+from nfwm.models.policy import PhysicsSimulator, Policy, PolicyTrainer, WorldModelSimulator
+from nfwm.training import autocast, cpu_has_amx, resolve_device
+from nfwm.worlds import make_world
+
+JOBS = ["prediction/neural_field", "prediction/vae_lstm", "prediction/conv_lstm", "catching/neural_field",
+        "catching/vae_lstm", "catch_predictor", "policy/physics", "policy/neural_field", "policy/vae_lstm"]
+
+
+def _world_model_job(experiment: str, world_name: str, model_name: str, device):
+    """A world model of the quick preset and one full-horizon batch of its training data."""
+    cfg = resolve("quick", experiment, world_name, model_name)
+    world = make_world(world_name, **cfg.data.world)
+    torch.manual_seed(0)
+    model = build_model(model_name, frame_shape=world.frame_shape, motor_dim=world.action_dim,
+                        **cfg.model.kwargs).to(device)
+    B, T = cfg.train.batch_size, cfg.data.seq_len
+    _, data = datasets.dataset(world_name, B, T, 0, cfg.data.world)
+    frames = data.frames.to(device)  # (B, T, 1, H, W)
+    motors = None if data.motors is None else data.motors.to(device)  # (B, T, M)
+    return model, (frames, motors, cfg.data.n_observed), cfg.train.grad_clip
+
+
+def _catching_parts(device):
+    cfg = resolve("quick", "catching", "arm", "physics")
+    return cfg, catching.settings(cfg), make_world("arm", **cfg.data.world)
+
+
+def _catch_predictor_job(device):
+    cfg, s, world = _catching_parts(device)
+    cs = s.catch_predictor
+    torch.manual_seed(0)
+    model = CatchPredictor(world.frame_shape, channels=list(cs.channels), feature_dim=cs.feature_dim,
+                           hidden_dim=cs.hidden_dim).to(device)
+    rollout = catching.exploratory_episodes(world, cs.batch_size, 0, cfg.data.n_observed, cs)
+    labels = catching.catch_targets(world, rollout, cs.target)[..., None]  # (B, T, 1)
+    return model, (rollout.frames.to(device), labels.to(device), cfg.data.n_observed), cfg.train.grad_clip
+
+
+def _policy_job(simulator_name: str, device):
+    cfg, s, world = _catching_parts(device)
+    ps, cs = s.policy, s.catch_predictor
+    torch.manual_seed(0)
+    predictor, scorer = None, s.physics_scorer
+    if simulator_name == "physics":
+        simulator = PhysicsSimulator(world)
+    else:
+        wm_cfg = resolve("quick", "catching", "arm", simulator_name)
+        wm = build_model(simulator_name, frame_shape=world.frame_shape, motor_dim=world.action_dim,
+                         **wm_cfg.model.kwargs).to(device)
+        simulator, scorer = WorldModelSimulator(wm), "catch_predictor"
+    if scorer == "catch_predictor":
+        predictor = CatchPredictor(world.frame_shape, channels=list(cs.channels), feature_dim=cs.feature_dim,
+                                   hidden_dim=cs.hidden_dim).to(device)
+    policy = Policy(world.frame_shape, channels=list(ps.channels), feature_dim=ps.feature_dim,
+                    hidden_dim=ps.hidden_dim).to(device)
+    trainer = PolicyTrainer(policy, simulator, catching.hold_command(world.params), world.params.episode_steps,
+                            catch_predictor=predictor, scorer=scorer, soft_catch_fn=world.soft_catch_score,
+                            segment_steps=ps.segment_steps, action_reg=ps.action_reg,
+                            objective=ps.objective).to(device)
+    starts = catching.episode_starts(world, ps.batch_size, 0, cfg.data.n_observed)
+    return trainer, (starts.frames.to(device), starts.states.to(device), cfg.data.n_observed), cfg.train.grad_clip
+
+
+def build_job(job: str, device):
+    """(model, (frames, side array, n_observed), grad_clip) of one job."""
+    if job.startswith("prediction/"):
+        return _world_model_job("prediction", "ballistic", job.split("/")[1], device)
+    if job.startswith("catching/"):
+        return _world_model_job("catching", "arm", job.split("/")[1], device)
+    if job == "catch_predictor":
+        return _catch_predictor_job(device)
+    return _policy_job(job.split("/")[1], device)
+
+
+class Stepper:
+    """One copy of a job's model, taking fit's optimiser steps of one stage in one precision."""
+
+    def __init__(self, model, stage: str, batch, grad_clip: float, precision: str, device):
+        self.model, self.stage, self.batch, self.precision, self.device = model, stage, batch, precision, device
+        self.params = list(model.stage_parameters(stage))
+        ids = {id(p) for p in self.params}
+        self.frozen = [p for p in model.parameters() if id(p) not in ids]
+        self.clip = grad_clip if grad_clip > 0 else math.inf
+        self.opt = torch.optim.Adam(self.params, lr=1e-4)
+
+    def step(self) -> tuple[float, float]:
+        for p in self.frozen:  # as fit freezes what the stage does not train
+            p.requires_grad_(False)
+        try:
+            sync(self.device)
+            t0 = time.perf_counter()
+            with autocast(self.device, self.precision):
+                loss, _ = self.model.stage_loss(self.stage, *self.batch)
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.params, self.clip)
+            self.opt.step()
+            sync(self.device)
+            return time.perf_counter() - t0, float(loss.detach())
+        finally:
+            for p in self.frozen:
+                p.requires_grad_(True)
+
+
+def measure(job: str, repeat: int, device) -> list[dict]:
+    model, batch, clip = build_job(job, device)
+    rows = []
+    for stage in model.stages():
+        steppers = {p: Stepper(copy.deepcopy(model), stage, batch, clip, p, device) for p in ("float32", "bfloat16")}
+        first = {p: s.step()[1] for p, s in steppers.items()}  # warm-up, from the same weights
+        times = {p: [] for p in steppers}
+        for _ in range(max(1, repeat)):
+            for p, s in steppers.items():
+                times[p].append(s.step()[0])
+        best = {p: min(v) for p, v in times.items()}
+        rows.append({"job": job, "stage": stage, "float32_s": round(best["float32"], 4),
+                     "bfloat16_s": round(best["bfloat16"], 4),
+                     "speedup": round(best["float32"] / best["bfloat16"], 3),
+                     "first_loss": first["float32"],
+                     "first_loss_rel_diff": abs(first["bfloat16"] - first["float32"]) / max(abs(first["float32"]), 1e-30)})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--jobs", nargs="+", choices=JOBS, default=JOBS)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
+    rows = [row for job in args.jobs for row in measure(job, args.repeat, device)]
+    out = {"benchmark": "precision", "torch": torch.__version__, "threads": args.threads, "cpu": cpu_model(),
+           "cpu_count": os.cpu_count(), "machine": platform.machine(), "device": str(device),
+           "cpu_has_amx": cpu_has_amx(), "onednn_max_cpu_isa": os.environ.get("ONEDNN_MAX_CPU_ISA"),
+           "repeat": args.repeat, "results": rows}
+    if device.type == "cuda":
+        out["gpu"] = torch.cuda.get_device_name(device)
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
