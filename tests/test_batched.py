@@ -73,6 +73,20 @@ def alone(tmp_path_factory):
 
 
 @pytest.mark.parametrize("impl", IMPLS)
+def test_fit_seeds_in_bfloat16_trains_every_seed_and_records_its_precision(alone, impl):
+    _, solo_curves = alone
+    cfgs, datas, models = tiny_runs(overrides=["train.precision=bfloat16"])
+    results = fit_seeds(cfgs, models, datas, impl=impl, progress=False)
+    for k, seed in enumerate(SEEDS):
+        assert results[k]["precision"] == "bfloat16" and results[k]["complete"]
+        losses = torch.tensor([r["loss"] for r in results[k]["history"]])
+        solo = torch.tensor([r["loss"] for r in solo_curves[k]])  # float32, the same seed alone
+        assert torch.isfinite(losses).all() and not torch.equal(losses, solo)
+        torch.testing.assert_close(losses[0], solo[0], rtol=2e-2, atol=0)  # the same weights and batch
+        assert all(p.dtype == torch.float32 for p in models[k].parameters())
+
+
+@pytest.mark.parametrize("impl", IMPLS)
 def test_fit_seeds_matches_fit_per_seed(alone, impl):
     solo_models, solo_curves = alone
     cfgs, datas, models = tiny_runs()

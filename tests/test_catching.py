@@ -200,6 +200,30 @@ def test_imagined_physics_episode_replays_the_real_one():
     assert torch.allclose(out["views"][:, :N_OBS], starts.frames[:, :N_OBS], atol=1e-6)
 
 
+@pytest.mark.parametrize("simulator", ["physics", "neural_field", "vae_lstm"])
+def test_a_bfloat16_policy_step_keeps_the_simulators_in_float32(simulator):
+    """Under train.precision = "bfloat16" the policy's layers run in bfloat16, but every simulator
+    takes float32 commands and the true physics integrates in float32."""
+    world = tiny_world()
+    field, predictor, policy, starts = tiny_parts(world)
+    model = None if simulator == "physics" else field if simulator == "neural_field" else \
+        build_model("vae_lstm", frame_shape=world.frame_shape, motor_dim=4, hidden_dim=16)
+    trainer = trainer_for(world, model, predictor, policy)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = trainer.rollout(starts.frames, starts.states, N_OBS)
+        loss, _ = trainer.stage_loss("policy", starts.frames, starts.states, N_OBS)
+    assert out["actions"].dtype == torch.float32 and torch.isfinite(loss)
+    loss.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in policy.parameters())
+    if simulator == "physics":
+        assert out["states"].dtype == torch.float32
+        with torch.no_grad():  # the same commands in float32 give the same states to float32 rounding
+            replay = world.simulate(len(starts.states), world.params.episode_steps, torch.Generator(),
+                                    actions=torch.cat([out["actions"], out["actions"][:, -1:]], dim=1),
+                                    state=starts.states[:, 0])
+        torch.testing.assert_close(out["states"], replay.states, rtol=1e-5, atol=1e-6)
+
+
 # ---- deployment ------------------------------------------------------------------------------
 
 def test_evaluation_episodes_are_fixed_and_shared():

@@ -65,6 +65,7 @@ def test_unknown_key_in_a_preset_file_names_the_table(tmp_path):
     ("train.steps=true", "train.steps must be an integer, got bool True"),
     ("train.lr_schedule=linear", "train.lr_schedule must be one of 'constant', 'cosine'"),
     ("train.device=tpu", "train.device must be one of 'auto', 'cpu', 'cuda'"),
+    ("train.precision=half", "train.precision must be one of 'auto', 'float32', 'bfloat16'"),
     ("data.world=3", "data.world must be a table, got int 3"),
     ("extra=3", "extra must be a table"),
 ])

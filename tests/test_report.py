@@ -334,3 +334,16 @@ def test_an_unreadable_metrics_file_is_named_and_its_seed_left_out(tmp_path):
     assert doc["results"]["n_seeds"] is None  # 3 seeds in every group but this one
     wm = doc["beyond_paper"]["catching"]["world_models"]["neural_field"]
     assert wm["median"] == pytest.approx(ARM_LOSS[1]) and wm["n"] == 3
+
+
+def test_training_precision_counts_every_trained_stage_of_the_finished_runs():
+    bf16 = {"stages": {"field": {}}, "precision": "bfloat16"}
+    metrics_by = {
+        ("prediction", "ballistic", "neural_field"): {0: {"train": bf16}, 1: {"train": bf16}},
+        ("prediction", "ballistic", "vae_lstm"): {0: {"train": {"stages": {"vae": {}, "lstm": {}}}}},  # before the key
+        ("catching", "arm", "neural_field"): {0: {"world_model": {"train": bf16}, "catch_predictor": {"train": bf16},
+                                                  "policy": {"train": {**bf16, "stages": {"policy": {}}}},
+                                                  "config": {"train": {"precision": "auto", "stages": 1}}}},
+    }
+    assert report.training_precisions(metrics_by) == {"bfloat16": 5, "float32": 2}
+    assert report.training_precisions({}) == {}

@@ -23,6 +23,8 @@ from torch import nn
 from nfwm import checkpoint
 from nfwm.config import from_dict
 from nfwm.io import NfwmError, read_jsonl
+from nfwm import training
+from nfwm.config import config_hash
 from nfwm.training import (
     BatchSampler,
     TrainingInterrupted,
@@ -31,6 +33,7 @@ from nfwm.training import (
     horizon_at,
     lr_at,
     resolve_device,
+    resolve_precision,
 )
 from nfwm.worlds.ballistic import BallisticWorld
 
@@ -325,6 +328,58 @@ def test_resume_ignores_execution_settings(tmp_path_factory, ref_default):
     resumed = make_model()
     fit(resumed, tiny_cfg(log_every=7, checkpoint_every=0, eval_every=3), run, make_data(), progress=False)
     assert_same_weights(resumed.state_dict(), ref_weights)
+
+
+# ---------------------------------------------------------------------------
+# Precision: bfloat16 autocast of the training step.
+
+def test_auto_precision_takes_bfloat16_only_on_a_cpu_with_amx(monkeypatch):
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    monkeypatch.setattr(training, "cpu_has_amx", lambda: True)
+    assert resolve_precision("auto", cpu) == "bfloat16" and resolve_precision("auto", cuda) == "float32"
+    monkeypatch.setattr(training, "cpu_has_amx", lambda: False)
+    assert resolve_precision("auto", cpu) == "float32"
+    assert [resolve_precision(p, d) for p in ("float32", "bfloat16") for d in (cpu, cuda)] == \
+        ["float32", "float32", "bfloat16", "bfloat16"]
+    with pytest.raises(NfwmError, match="train.precision='half' is invalid"):
+        resolve_precision("half", cpu)
+    # float32 hashes as a config from before the key existed, so those checkpoints still resume.
+    plain = tiny_cfg()
+    assert plain.train.precision == "float32"
+    assert config_hash(tiny_cfg(precision="bfloat16")) != config_hash(plain) != config_hash(tiny_cfg(precision="auto"))
+
+
+def test_bfloat16_training_keeps_float32_weights_and_records_its_precision(tmp_path, ref_default):
+    _, ref_lines = ref_default
+    model = make_model()
+    out = fit(model, tiny_cfg(precision="bfloat16"), tmp_path, make_data(), progress=False)
+    assert out["precision"] == "bfloat16" and checkpoint.read(tmp_path / "checkpoint.pt")["summary"]["precision"] == "bfloat16"
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    lines = [(r["stage"], r["step"], r["loss"]) for r in read_jsonl(tmp_path / "metrics.jsonl")]
+    assert [line[:2] for line in lines] == [line[:2] for line in ref_lines]
+    losses, ref = torch.tensor([line[2] for line in lines]), torch.tensor([line[2] for line in ref_lines])
+    assert torch.isfinite(losses).all() and not torch.equal(losses, ref)  # it did run in bfloat16
+    # The first logged losses (same weights, same batches, up to 5 steps apart) agree to bfloat16's rounding.
+    torch.testing.assert_close(losses[0], ref[0], rtol=2e-2, atol=0)
+    assert fit(make_model(), tiny_cfg(), tmp_path / "fp32", make_data(), progress=False)["precision"] == "float32"
+
+
+def test_a_resumed_run_keeps_the_precision_it_began_with(tmp_path_factory, monkeypatch):
+    monkeypatch.setattr(training, "cpu_has_amx", lambda: True)
+    ref_dir = tmp_path_factory.mktemp("bf16_reference")
+    reference_model = make_model()
+    fit(reference_model, tiny_cfg(precision="bfloat16"), ref_dir, make_data(), progress=False)
+
+    run = tmp_path_factory.mktemp("bf16_resumed")
+    model = make_model()
+    model.signal_at, model.signal_number = 12, signal.SIGUSR2
+    with pytest.raises(TrainingInterrupted):
+        fit(model, tiny_cfg(precision="auto"), run, make_data(), progress=False)  # auto: bfloat16 here
+    monkeypatch.setattr(training, "cpu_has_amx", lambda: False)  # resumed where auto would mean float32
+    resumed = make_model()
+    out = fit(resumed, tiny_cfg(precision="auto"), run, make_data(), progress=False)
+    assert out["precision"] == "bfloat16"
+    assert_same_weights(resumed.state_dict(), reference_model.state_dict())  # bit for bit
 
 
 # ---------------------------------------------------------------------------

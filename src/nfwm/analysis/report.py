@@ -184,6 +184,27 @@ def sequence_max(d: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- the analysis
 
 
+def training_precisions(metrics_by: dict) -> dict[str, int]:
+    """How many trained stages of the finished runs ran in each arithmetic (train.precision as
+    resolved; a run written before the setting existed trained in float32)."""
+    counts: dict[str, int] = {}
+
+    def walk(d) -> None:
+        if not isinstance(d, dict):
+            return
+        for key, value in d.items():
+            if key == "train" and isinstance(value, dict) and "stages" in value:
+                p = value.get("precision", "float32")
+                counts[p] = counts.get(p, 0) + len(value["stages"])
+            elif key != "config":
+                walk(value)
+
+    for by_seed in metrics_by.values():
+        for m in by_seed.values():
+            walk(m)
+    return dict(sorted(counts.items()))
+
+
 def analyse(runs_dir: str | Path, n_boot: int = N_BOOT, seeds: Optional[list[int]] = None) -> dict:
     """Everything the report shows, from the finished runs of runs_dir (nothing is written).
 
@@ -210,7 +231,8 @@ def analyse(runs_dir: str | Path, n_boot: int = N_BOOT, seeds: Optional[list[int
             notes.append(str(exc))
     values: dict[str, dict[int, float]] = {}  # "prediction/ballistic/neural_field" -> {seed: value}
     res: dict = {}
-    beyond: dict = {"bootstrap": {"n_boot": n_boot, "seed": BOOT_SEED, "level": 0.95}}
+    beyond: dict = {"bootstrap": {"n_boot": n_boot, "seed": BOOT_SEED, "level": 0.95},
+                    "training_precision": training_precisions(metrics_by)}
 
     def models_of(exp, world):
         found = sorted(m for (e, w, m) in metrics_by if (e, w) == (exp, world))
@@ -477,7 +499,9 @@ def render_markdown(a: dict, runs_dir: Path, figures: dict) -> str:
     L = ["# Reproduction report", "",
          f"Runs directory: `{runs_dir}`. Finished runs: {n_done} of {len(a['runs'])} run directories. "
          f"SciPy {stats.scipy_version()}, numpy {np.__version__}, nfwm {__version__}.",
-         f"Bootstraps: {beyond['bootstrap']['n_boot']} resamples, seed {BOOT_SEED}, percentile 95% intervals.", ""]
+         f"Bootstraps: {beyond['bootstrap']['n_boot']} resamples, seed {BOOT_SEED}, percentile 95% intervals.",
+         "Training arithmetic (train.precision, stages trained): "
+         + (", ".join(f"{p} {n}" for p, n in beyond["training_precision"].items()) or "not recorded in the runs") + ".", ""]
 
     L += ["## Findings of the paper", "",
           "Each finding is judged on the direction of the paper's claim with our runs; significance is shown beside it.", "",
