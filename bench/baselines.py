@@ -30,7 +30,10 @@ ballistic --model M --preset quick`, resolved the same way with `nfwm.config.res
 `--steps S` sets every stage's steps to S and scales the warmup and the horizon ramp
 by the same factor, so a short run keeps the recipe's shape. `ratios` divide each
 model's numbers by the neural field's. Threads: `--threads` (default 1, as the quick
-preset's budget was measured). Prints one JSON object.
+preset's budget was measured). Both measurements run in the precision `fit` takes for the
+preset (`train.precision`, "auto": bfloat16 on a CPU with AMX, float32 elsewhere; reported
+per model as `precision`; `--precision float32` or `bfloat16` overrides it). Prints one
+JSON object.
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ from nfwm.config import resolve
 from nfwm.data import TEST_SEED, dataset
 from nfwm.experiments.prediction import predict
 from nfwm.models import MODELS, build_model, count_parameters
-from nfwm.training import fit, resolve_device
+from nfwm.training import autocast, fit, resolve_device, resolve_precision
 
 WORLD = "ballistic"
 
@@ -65,7 +68,7 @@ WORLD = "ballistic"
 def run_config(model_name: str, args):
     """The RunConfig of `nfwm train --experiment prediction --world ballistic --model M --preset P`, plus our overrides."""
     overrides = [f"train.threads={args.threads}", f"train.device={args.device}", f"train.eval_every={args.eval_every}",
-                 "train.checkpoint_every=0"]
+                 "train.checkpoint_every=0"] + ([f"train.precision={args.precision}"] if args.precision else [])
     if args.n_train:
         overrides.append(f"data.n_train={args.n_train}")
     if args.steps:
@@ -77,7 +80,9 @@ def run_config(model_name: str, args):
 
 
 def seconds_per_step(model_name: str, cfg, frames: torch.Tensor, repeat: int, device: torch.device) -> dict:
-    """Best time of one full-horizon optimiser step of each stage, batch cfg.train.batch_size."""
+    """Best time of one full-horizon optimiser step of each stage, batch cfg.train.batch_size, in the
+    precision `fit` takes for cfg (train.precision resolved on this device)."""
+    precision = resolve_precision(cfg.train.precision, device)
     torch.manual_seed(cfg.seed)
     model = build_model(model_name, frame_shape=tuple(frames.shape[2:]), motor_dim=0, **cfg.model.kwargs).to(device)
     model.train()
@@ -93,7 +98,8 @@ def seconds_per_step(model_name: str, cfg, frames: torch.Tensor, repeat: int, de
         for i in range(1 + max(1, repeat)):
             sync(device)
             t0 = time.perf_counter()
-            loss, _ = model.stage_loss(stage, x, None, cfg.data.n_observed)
+            with autocast(device, precision):
+                loss, _ = model.stage_loss(stage, x, None, cfg.data.n_observed)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip if cfg.train.grad_clip > 0 else math.inf)
@@ -189,6 +195,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--precision", choices=("auto", "float32", "bfloat16"), default=None,
+                        help="train.precision for every model (default: the preset's)")
     parser.add_argument("--no-train", action="store_true", help="only seconds per step, no time-to-target run")
     parser.add_argument("--runs", default=None, help="keep the run directories here (default: a temporary directory)")
     args = parser.parse_args()
@@ -210,6 +218,7 @@ def main() -> None:
             _, train = dataset(WORLD, cfg.data.n_train, cfg.data.seq_len, cfg.seed, cfg.data.world)
             sps = seconds_per_step(name, cfg, train.frames, args.repeat, device)
             row = {"seconds_per_step": sps, "total_seconds_per_step": round(sum(sps.values()), 4),
+                   "precision": resolve_precision(cfg.train.precision, device),
                    "batch": cfg.train.batch_size, "seq_len": cfg.data.seq_len, "blind_steps": cfg.blind_steps}
             if not args.no_train:
                 row["time_to_target"] = time_to_target(name, cfg, train, probe, target,

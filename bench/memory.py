@@ -30,7 +30,8 @@ Sizes (the preset's unless --batch / --seq-len say otherwise):
 A real run also holds its training set, which this leaves out: `train_frames_mib` gives
 the size of the preset's training frames (n_train x seq_len x H x W float32) to add.
 Policy training through a frozen world model (Exp. 2) is measured by
-bench/catching_memory.py. Prints one JSON object.
+bench/catching_memory.py. The step runs in the precision `fit` takes for the preset
+(`train.precision` resolved on this CPU; `--precision` overrides it). Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -50,12 +51,15 @@ import torch
 torch.set_num_threads(args["threads"])
 from nfwm.config import resolve
 from nfwm.models import build_model, count_parameters
+from nfwm.training import autocast, resolve_precision
 
 def rss_kib():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kibibytes on Linux
 
 imports_kib = rss_kib()
-cfg = resolve(args["preset"], args["experiment"], args["world"], args["model"])
+cfg = resolve(args["preset"], args["experiment"], args["world"], args["model"],
+              overrides=[f"train.precision={args['precision']}"] if args["precision"] else [])
+precision = resolve_precision(cfg.train.precision, torch.device("cpu"))  # as fit takes it
 batch = torch.load(args["batch_file"], weights_only=True)
 frames, motors = batch["frames"], batch["motors"]  # (B, T, 1, H, W), (B, T, M) or None
 B, T, _, H, W = frames.shape
@@ -74,14 +78,15 @@ built_kib = rss_kib()
 times = []
 for _ in range(args["steps"]):
     t0 = time.perf_counter()
-    loss, _ = model.stage_loss(stage, frames, motors, cfg.data.n_observed)
+    with autocast(torch.device("cpu"), precision):
+        loss, _ = model.stage_loss(stage, frames, motors, cfg.data.n_observed)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(params, clip)
     opt.step()
     times.append(time.perf_counter() - t0)
 print(json.dumps({"imports_kib": imports_kib, "built_kib": built_kib, "peak_kib": rss_kib(),
-                  "seconds_per_step": min(times), "n_params": count_parameters(model)}))
+                  "seconds_per_step": min(times), "n_params": count_parameters(model), "precision": precision}))
 """
 
 WORLDS = {"prediction": "ballistic", "catching": "arm"}
@@ -119,7 +124,8 @@ def measure(cfg: dict, batch: dict) -> dict:
             "model_and_batch_mib": round(mib["built_mib"] - mib["imports_mib"], 1),
             "training_mib": round(mib["peak_mib"] - mib["built_mib"], 1),
             "train_frames_mib": batch["train_frames_mib"],
-            "seconds_per_step": round(out["seconds_per_step"], 3), "steps": cfg["steps"], "wall_s": round(wall, 1)}
+            "seconds_per_step": round(out["seconds_per_step"], 3), "steps": cfg["steps"], "wall_s": round(wall, 1),
+            "precision": out["precision"]}
 
 
 def main() -> None:
@@ -131,6 +137,8 @@ def main() -> None:
     parser.add_argument("--seq-len", type=int, default=0, help="frames per sequence (0: the preset's)")
     parser.add_argument("--steps", type=int, default=3, help="optimiser steps per measurement")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--precision", choices=("auto", "float32", "bfloat16"), default=None,
+                        help="train.precision (default: the preset's)")
     args = parser.parse_args()
     results = []
     with tempfile.TemporaryDirectory(prefix="nfwm-memory-") as folder:
@@ -140,7 +148,7 @@ def main() -> None:
                 for stage in STAGES.get(name, ["field"]):
                     results.append(measure({"experiment": experiment, "world": WORLDS[experiment], "model": name,
                                             "stage": stage, "preset": args.preset, "steps": max(1, args.steps),
-                                            "threads": args.threads}, batch))
+                                            "threads": args.threads, "precision": args.precision}, batch))
     peak = max(r["peak_mib"] for r in results)
     print(json.dumps({"benchmark": "memory", "torch": __import__("torch").__version__, "threads": args.threads,
                       "cpu": cpu_model(), "cpu_count": os.cpu_count(), "machine": platform.machine(),

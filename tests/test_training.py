@@ -349,6 +349,18 @@ def test_auto_precision_takes_bfloat16_only_on_a_cpu_with_amx(monkeypatch):
     assert config_hash(tiny_cfg(precision="bfloat16")) != config_hash(plain) != config_hash(tiny_cfg(precision="auto"))
 
 
+@pytest.mark.parametrize("isa, amx", [(None, True), ("AVX512_CORE_AMX", True), ("ALL", True),
+                                      ("AVX512_CORE_BF16", False), ("avx2", False)])
+def test_onednn_capped_below_amx_counts_as_no_amx(monkeypatch, isa, amx):
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)  # what cpuinfo says
+    if isa is None:
+        monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+    else:
+        monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", isa)
+    assert training.cpu_has_amx() is amx
+    assert resolve_precision("auto", torch.device("cpu")) == ("bfloat16" if amx else "float32")
+
+
 def test_bfloat16_training_keeps_float32_weights_and_records_its_precision(tmp_path, ref_default):
     _, ref_lines = ref_default
     model = make_model()

@@ -101,8 +101,8 @@ class TrainConfig:
     precision: Literal["auto", "float32", "bfloat16"] = "float32"
     """The training step's arithmetic: "bfloat16" runs its forward under torch.autocast (the
     convolutions and matmuls in bfloat16; the weights, the optimiser and the loss stay float32);
-    "auto" takes bfloat16 on a CPU with AMX tiles, where a field's step measured 3-4x faster,
-    and float32 elsewhere (bfloat16 measured 0.7x without AMX, 0.08x on AVX2; unmeasured on
+    "auto" takes bfloat16 on a CPU with AMX tiles, where a field's step measured 2.8-3.5x faster,
+    and float32 elsewhere (bfloat16 measured 0.6-0.7x without AMX, 0.07-0.09x on AVX2; unmeasured on
     CUDA). Evaluation always runs in float32. A resumed run keeps the precision it began with."""
 
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import math
+import os
 import random
 import signal
 import threading
@@ -86,7 +87,14 @@ def resolve_device(name: str) -> torch.device:
 
 
 def cpu_has_amx() -> bool:
-    """Whether this CPU has AMX tiles (Intel Sapphire Rapids and later), which run bfloat16 matrix work."""
+    """Whether this CPU has AMX tiles (Intel Sapphire Rapids and later) that oneDNN may use for bfloat16.
+
+    ONEDNN_MAX_CPU_ISA set to an instruction set below AMX (AVX2, AVX512_CORE_BF16, ...) caps
+    oneDNN there, and then this is False too: bfloat16 would be emulated, which is slower.
+    """
+    isa = os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper()
+    if isa and isa not in ("ALL", "DEFAULT") and "AMX" not in isa:
+        return False
     try:
         return bool(torch.cpu._is_amx_tile_supported())
     except (AttributeError, RuntimeError):  # an older torch, or a CPU torch cannot query
@@ -97,8 +105,9 @@ def resolve_precision(name: str, device: torch.device) -> str:
     """train.precision -> "float32" or "bfloat16" on `device`; "auto" takes bfloat16 only where it measured faster.
 
     bench/precision.py, one thread, a training step of the quick preset's models: bfloat16 autocast
-    against float32 with AMX 3-4x faster for the fields; without AMX oneDNN emulates it, 0.7x
-    (AVX512-BF16) to 0.08x (AVX2), so "auto" stays float32 there. CUDA: unmeasured, float32.
+    against float32 with AMX 2.8-3.5x faster for the fields; without AMX oneDNN emulates it,
+    0.6-0.7x (AVX512-BF16) to 0.07-0.09x (AVX2), so "auto" stays float32 there. CUDA:
+    unmeasured, float32.
     """
     if name == "auto":
         return "bfloat16" if device.type == "cpu" and cpu_has_amx() else "float32"
