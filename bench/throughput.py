@@ -53,7 +53,7 @@ the repeats interleaved so that the shared machine's noise falls on all alike:
                     reported and skipped
     threads         torch.set_num_threads for each of --threads (CPU; default 1 2)
 
-With --tried, five more, to measure levers against the plain step:
+With --tried, six more, to measure levers against the plain step:
 
     euler_full      the field's update as the full Euler step h + (dt/tau)(drive - h) even
                     at dt/tau = 1, where NeuralField.update now takes h = drive: the speed-up
@@ -71,6 +71,8 @@ With --tried, five more, to measure levers against the plain step:
     fft             the lateral convolution through the FFT (rfft2 of the zero-padded map,
                     a C x C complex product per frequency, irfft2, crop): about 6x fewer
                     FLOPs than the direct 7 x 7 convolution at these sizes
+    readout_linear  the 1 x 1 readout W_out as F.linear over the channels of the state's
+                    NHWC view (it is channels_last on the CPU) instead of a convolution
 
 --amp runs the step under torch.autocast with bfloat16. Timings synchronise CUDA before
 and after every step. Prints one JSON object.
@@ -232,6 +234,18 @@ class _FFTLateral(torch.nn.Module):
         return torch.fft.irfft2(Y, s=(Hp, Wp))[..., p:p + self.height, p:p + self.width]
 
 
+class _LinearReadout(torch.nn.Module):
+    """The 1 x 1 readout W_out as F.linear over the channels of the (channels_last) state's NHWC view."""
+
+    def __init__(self, conv: torch.nn.Conv2d):
+        super().__init__()
+        self.conv = conv
+
+    def forward(self, h):
+        w = self.conv.weight.flatten(1)  # (1, C)
+        return F.linear(h.permute(0, 2, 3, 1), w, self.conv.bias).permute(0, 3, 1, 2)  # (B, 1, H, W)
+
+
 def _readout_after_rollout(model, frames, motors=None, n_observed=3, return_states=False):
     """NeuralField.rollout with the readout once over all stacked states, after the loop (the former rollout)."""
     B, T = model.check_inputs(frames, motors, n_observed)
@@ -287,6 +301,8 @@ class Case:
             model.update = types.MethodType(_euler_full_update, model)
         elif variant == "fused_backward":
             model.rollout = types.MethodType(_fused_rollout, model)
+        elif variant == "readout_linear":
+            model.readout = _LinearReadout(model.readout)
         elif variant == "fft":
             _, H, W = model.frame_shape
             model.lateral = _FFTLateral(model.lateral, H, W)
@@ -433,7 +449,9 @@ def main() -> None:
                         help="skip the layout variants (contiguous, channels_last_weights)")
     parser.add_argument("--tried", action="store_true",
                         help="also the levers measured against the plain step: euler_full, readout_after, "
-                             "former, fused_backward, fft")
+                             "former, fused_backward, fft, readout_linear")
+    parser.add_argument("--variants", nargs="+", default=None,
+                        help="exactly these variants beside eager (instead of the flags' selection)")
     parser.add_argument("--paper", action="store_true", help="also the paper-size arm field (45 x 120)")
     parser.add_argument("--paper-batch", type=int, default=8)
     parser.add_argument("--configs", nargs="+", choices=sorted(CONFIGS), default=None,
@@ -446,7 +464,9 @@ def main() -> None:
     threads = args.threads or ([1, 2] if device.type == "cpu" else [torch.get_num_threads()])
     configs = args.configs or (["ballistic", "arm_quick"] + (["arm_paper"] if args.paper else []))
     variants = ["eager"] + ([] if args.no_layouts else ["contiguous", "channels_last_weights"]) + (["compile"] if args.compile else []) \
-        + (["euler_full", "readout_after", "former", "fused_backward", "fft"] if args.tried else [])
+        + (["euler_full", "readout_after", "former", "fused_backward", "fft", "readout_linear"] if args.tried else [])
+    if args.variants:
+        variants = ["eager"] + [v for v in args.variants if v != "eager"]
     n = args.matmul_n or (2048 if device.type == "cpu" else 8192)
 
     matmul = []

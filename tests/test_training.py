@@ -389,7 +389,8 @@ def test_a_resumed_run_keeps_the_precision_it_began_with(tmp_path_factory, monke
         fit(model, tiny_cfg(precision="auto"), run, make_data(), progress=False)  # auto: bfloat16 here
     monkeypatch.setattr(training, "cpu_has_amx", lambda: False)  # resumed where auto would mean float32
     resumed = make_model()
-    out = fit(resumed, tiny_cfg(precision="auto"), run, make_data(), progress=False)
+    with pytest.warns(UserWarning, match="began in bfloat16, which this CPU has no AMX for"):
+        out = fit(resumed, tiny_cfg(precision="auto"), run, make_data(), progress=False)
     assert out["precision"] == "bfloat16"
     assert_same_weights(resumed.state_dict(), reference_model.state_dict())  # bit for bit
 

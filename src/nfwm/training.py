@@ -35,6 +35,7 @@ import random
 import signal
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -400,6 +401,9 @@ def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, pr
     # Resolved once, when the run begins, and kept in its checkpoint: a run resumed on another
     # machine goes on in the arithmetic it began with (checkpoints from before this key: float32).
     precision = summary.setdefault("precision", "float32" if state else resolve_precision(t.precision, device))
+    if state is not None and precision == "bfloat16" and device.type == "cpu" and not cpu_has_amx():
+        warnings.warn(f"{ckpt_path} began in bfloat16, which this CPU has no AMX for: it goes on in bfloat16, "
+                      f"emulated and several times slower (docs/training.md, \"Precision\")", stacklevel=3)
     wall = state["wall_s"] if state else 0.0
     first, saved_at = 0, None  # saved_at: (stage, step) of the checkpoint on disk
     if state is not None:
@@ -423,7 +427,8 @@ def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, pr
         flags = {p: p.requires_grad for p in model.parameters()}
         for p in model.parameters():
             p.requires_grad_(id(p) in ids)
-        bar = tqdm(total=t.steps, initial=step, desc=f"{cfg.model.name}/{stage} [{si + 1}/{len(stages)}]",
+        bar = tqdm(total=t.steps, initial=step, desc=f"{cfg.model.name}/{stage} [{si + 1}/{len(stages)}]"
+                   + (" bf16" if precision == "bfloat16" else ""),
                    disable=not progress, dynamic_ncols=True, mininterval=0.5, leave=True)
         tic = time.perf_counter()
         try:
