@@ -79,10 +79,10 @@ def run_config(model_name: str, args):
     return resolve(args.preset, "prediction", WORLD, model_name, args.seed, overrides)
 
 
-def seconds_per_step(model_name: str, cfg, frames: torch.Tensor, repeat: int, device: torch.device) -> dict:
-    """Best time of one full-horizon optimiser step of each stage, batch cfg.train.batch_size, in the
-    precision `fit` takes for cfg (train.precision resolved on this device)."""
-    precision = resolve_precision(cfg.train.precision, device)
+def seconds_per_step(model_name: str, cfg, frames: torch.Tensor, repeat: int, device: torch.device,
+                     precision: str) -> dict:
+    """Best time of one full-horizon optimiser step of each stage, batch cfg.train.batch_size, in
+    `precision` (what `fit` takes for cfg: train.precision resolved on this device)."""
     torch.manual_seed(cfg.seed)
     model = build_model(model_name, frame_shape=tuple(frames.shape[2:]), motor_dim=0, **cfg.model.kwargs).to(device)
     model.train()
@@ -216,9 +216,10 @@ def main() -> None:
         for name in args.models:
             cfg = run_config(name, args)
             _, train = dataset(WORLD, cfg.data.n_train, cfg.data.seq_len, cfg.seed, cfg.data.world)
-            sps = seconds_per_step(name, cfg, train.frames, args.repeat, device)
+            precision = resolve_precision(cfg.train.precision, device)
+            sps = seconds_per_step(name, cfg, train.frames, args.repeat, device, precision)
             row = {"seconds_per_step": sps, "total_seconds_per_step": round(sum(sps.values()), 4),
-                   "precision": resolve_precision(cfg.train.precision, device),
+                   "precision": precision,
                    "batch": cfg.train.batch_size, "seq_len": cfg.data.seq_len, "blind_steps": cfg.blind_steps}
             if not args.no_train:
                 row["time_to_target"] = time_to_target(name, cfg, train, probe, target,

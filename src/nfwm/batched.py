@@ -106,6 +106,7 @@ from .training import (
     _evaluate,
     _plain_hparams,
     _rng_state,
+    _run_precision,
     _seed_everything,
     _set_rng_state,
     _SignalGuard,
@@ -117,7 +118,6 @@ from .training import (
     horizon_at,
     lr_at,
     resolve_device,
-    resolve_precision,
 )
 
 IMPLS = ("grouped", "vmap")
@@ -381,8 +381,7 @@ def _train_seeds(cfgs, models, arrays, device, impl, progress, state, guard, dir
     histories: list[list[dict]] = [[] for _ in range(K)]
     last_evals: list[Optional[dict]] = [None] * K
     step, wall, saved_at = 0, 0.0, None
-    # As in fit: resolved when the batch begins and kept in its checkpoint.
-    precision = resolve_precision(t.precision, device) if state is None else state.get("precision", "float32")
+    precision = _run_precision(t.precision, device, state, ckpt_path)  # kept in the batch's checkpoint
     if state is not None:
         with torch.no_grad():
             for name, p in params.items():

@@ -117,6 +117,19 @@ def resolve_precision(name: str, device: torch.device) -> str:
     raise NfwmError(f"train.precision={name!r} is invalid: must be one of 'auto', 'float32', 'bfloat16'")
 
 
+def _run_precision(name: str, device: torch.device, resumed: Optional[dict], checkpoint_path: Path) -> str:
+    """The precision a run trains in: train.precision resolved when it begins (`resumed` None); on
+    resume the one its checkpoint records in `resumed` (float32 for checkpoints from before the
+    setting), so a run goes on in the arithmetic it began with, on any machine."""
+    if resumed is None:
+        return resolve_precision(name, device)
+    precision = resumed.get("precision", "float32")
+    if precision == "bfloat16" and device.type == "cpu" and not cpu_has_amx():
+        warnings.warn(f"{checkpoint_path} began in bfloat16, which this CPU has no AMX for: it goes on in bfloat16, "
+                      f"emulated and several times slower (docs/training.md, \"Precision\")", stacklevel=4)
+    return precision
+
+
 def autocast(device: torch.device, precision: str):
     """The context a training step's forward runs in: bfloat16 autocast, or nothing for float32."""
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
@@ -398,12 +411,7 @@ def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, pr
            ckpt_path, metrics_path, identity, cfg_dict, cfg_hash) -> dict:
     t, n_obs = cfg.train, cfg.data.n_observed
     summary = dict(state["summary"]) if state else {"stages": {}, "wall_s": 0.0, "complete": False, "eval": None}
-    # Resolved once, when the run begins, and kept in its checkpoint: a run resumed on another
-    # machine goes on in the arithmetic it began with (checkpoints from before this key: float32).
-    precision = summary.setdefault("precision", "float32" if state else resolve_precision(t.precision, device))
-    if state is not None and precision == "bfloat16" and device.type == "cpu" and not cpu_has_amx():
-        warnings.warn(f"{ckpt_path} began in bfloat16, which this CPU has no AMX for: it goes on in bfloat16, "
-                      f"emulated and several times slower (docs/training.md, \"Precision\")", stacklevel=3)
+    precision = summary["precision"] = _run_precision(t.precision, device, summary if state else None, ckpt_path)
     wall = state["wall_s"] if state else 0.0
     first, saved_at = 0, None  # saved_at: (stage, step) of the checkpoint on disk
     if state is not None:
