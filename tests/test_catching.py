@@ -80,7 +80,7 @@ def test_policy_training_never_updates_the_world_model_or_the_catch_predictor(tm
 
     monkeypatch.setattr(torch.optim, "Adam", RecordingAdam)
     cfg = tiny_config("neural_field")
-    scfg = catching.stage_config(cfg, "policy", dict(policy.hparams), steps=3, batch_size=2, lr=1e-2, n_train=4,
+    scfg = catching.stage_config(cfg, "policy", dict(policy.hparams), steps=3, batch_size=2, lr=1e-2, grad_clip=1.0, n_train=4,
                                  seq_len=N_OBS + 1, eval_every=0, extra={}, upstream="x")
     catching.fit(trainer, scfg, tmp_path / "policy", starts, progress=False)
 
@@ -275,10 +275,11 @@ def tiny_preset() -> dict:
         "train": {"steps": 2, "batch_size": 4, "warmup_steps": 0, "checkpoint_every": 1, "log_every": 1},
         "extra": {"eval_episodes": 6, "figure_episodes": 2, "analysis_sequences": 2,
                   "catch_predictor": {"n_episodes": 8, "n_test_episodes": 4, "steps": 2, "batch_size": 4,
-                                      "channels": [4, 4], "feature_dim": 8, "hidden_dim": 8},
+                                      "channels": [4, 4], "feature_dim": 8, "hidden_dim": 8,
+                                      "counterfactual_balls": 1, "ball_removed_fraction": 0.5},
                   "policy": {"n_starts": 4, "steps": 2, "batch_size": 2, "eval_every": 1,
                              "channels": [4, 4], "feature_dim": 8, "hidden_dim": 8}},
-        "neural_field": {"model": {"kwargs": {"channels": 4}}},
+        "neural_field": {"model": {"kwargs": {"channels": 4}}, "train": {"grad_clip": 0.02}},
     }}
 
 
@@ -410,3 +411,117 @@ def test_catch_targets_are_caught_by_t_or_the_soft_catch_trace():
     cfg = resolve("quick", "catching", "arm", "neural_field", overrides=['extra.catch_predictor.target="soft"'])
     with pytest.raises(NfwmError, match="target must be one of"):
         catching.settings(cfg)
+
+
+# ---- the catch predictor must look at the ball --------------------------------------------------
+
+def test_counterfactual_and_ball_removed_replays_keep_the_motion_and_change_the_ball():
+    world = make_world("arm", height=23, width=60, dt_s=0.02, episode_steps=24, substeps=1)
+    s = catching.CatchPredictorSettings(counterfactual_balls=1, ball_removed_fraction=0.5)
+    n = 16
+    r = catching.predictor_episodes(world, n, seed=3, n_observed=N_OBS, s=s)
+    base = catching.exploratory_episodes(world, n, seed=3, n_observed=N_OBS, s=s)
+    assert len(r.frames) == n + n + n // 2
+    assert torch.equal(r.states[:n], base.states)
+    replay, removed = r[n:2 * n], r[2 * n:]
+    # The same commands and (the ball being massless) the same arm motion, another ball.
+    assert torch.equal(replay.motors, base.motors) and torch.equal(removed.motors, base.motors[: n // 2])
+    assert torch.allclose(replay.states[..., :4], base.states[..., :4])
+    assert not torch.allclose(replay.states[:, 0, arm.BALL_X], base.states[:, 0, arm.BALL_X])
+    # A removed ball is never caught, never drawn, and its soft target is 0.
+    assert not removed.caught.any()
+    assert float(removed.masks[:, :, 1].float().sum()) == 0.0
+    assert float(catching.catch_targets(world, removed, "soft_catch").max()) < 1e-6
+    # Deterministic given the seed.
+    assert torch.equal(catching.predictor_episodes(world, n, seed=3, n_observed=N_OBS, s=s).states, r.states)
+
+
+def test_a_smaller_target_sigma_scores_near_misses_lower():
+    world = make_world("arm", height=23, width=60, dt_s=0.02, episode_steps=24, substeps=1, soft_catch_sigma_m=0.3)
+    r = catching.exploratory_episodes(world, 32, seed=4, n_observed=N_OBS, s=catching.CatchPredictorSettings())
+    wide, sharp = (catching.catch_targets(world, r, "soft_catch", sigma) for sigma in (0.0, 0.1))
+    assert torch.equal(wide, catching.catch_targets(world, r, "soft_catch", 0.3))
+    assert (sharp <= wide + 1e-6).all() and (sharp < wide - 1e-3).any()
+    assert torch.equal(sharp[r.caught], wide[r.caught])  # a catch is 1 whatever sigma
+
+
+class _TimeOnly(torch.nn.Module):
+    """A constructed predictor that ignores the frames: the same logits for any scene."""
+
+    def forward(self, frames):
+        B, T = frames.shape[:2]
+        return torch.linspace(-2, 2, T).expand(B, T)
+
+
+class _Brightness(torch.nn.Module):
+    """A constructed predictor that reads the frames: the more there is drawn, the likelier a catch."""
+
+    def forward(self, frames):
+        return 0.2 * frames.flatten(2).sum(-1) - 4.0  # (B, T)
+
+
+def test_ball_probe_detects_a_predictor_that_ignores_the_ball():
+    world = tiny_world()
+    episodes = catching.exploratory_episodes(world, 6, seed=1, n_observed=N_OBS, s=catching.CatchPredictorSettings())
+    ignores = catching.ball_probe(_TimeOnly(), world, None, episodes, N_OBS, "cpu")
+    assert ignores["final_prob_without_ball"] == pytest.approx(ignores["final_prob_with_ball"])
+    assert ignores["final_prob_ratio"] == pytest.approx(1.0)
+    looks = catching.ball_probe(_Brightness(), world, None, episodes, N_OBS, "cpu")
+    assert looks["final_prob_without_ball"] < looks["final_prob_with_ball"]
+    assert looks["value_without_ball"] < looks["value_with_ball"] and looks["final_prob_ratio"] < 0.99
+    # Through a world model the probe compares its reconstructions of the two versions.
+    field, *_ = tiny_parts(world)
+    through = catching.ball_probe(_TimeOnly(), world, field.eval(), episodes, N_OBS, "cpu")
+    assert through["final_prob_ratio"] == pytest.approx(1.0)
+
+
+def test_action_diversity_is_zero_for_one_stereotyped_motion():
+    motors = torch.rand(1, 10, 4).expand(5, 10, 4)
+    assert catching.action_diversity(motors, N_OBS) == 0.0
+    assert catching.action_diversity(torch.rand(5, 10, 4), N_OBS) > 0.05
+
+
+def test_each_stage_trains_with_its_own_gradient_clip(finished_runs):
+    import tomllib
+
+    run_dir, _ = finished_runs["neural_field"]
+    clip = {stage: tomllib.loads((run_dir / stage / "config.toml").read_text())["train"]["grad_clip"]
+            for stage in ("world_model", "catch_predictor", "policy")}
+    assert clip == {"world_model": 0.02, "catch_predictor": 1.0, "policy": 1.0}
+    cfg = tiny_config("neural_field", ["extra.catch_predictor.grad_clip=0.5", "extra.policy.grad_clip=0"])
+    s = catching.settings(cfg)
+    assert (s.catch_predictor.grad_clip, s.policy.grad_clip) == (0.5, 0.0)
+    with pytest.raises(NfwmError, match="extra.policy.grad_clip"):
+        catching.settings(tiny_config("neural_field", ["extra.policy.grad_clip=-1"]))
+
+
+@pytest.mark.parametrize("key", ["neural_field", "physics", "physics_cp"])
+def test_every_run_records_the_standing_diagnostics(finished_runs, key):
+    run_dir, _ = finished_runs[key]
+    d = json.loads((run_dir / "metrics.json").read_text())["diagnostics"]
+    assert d["action_diversity"]["policy"] >= 0 and d["action_diversity"]["babbling"] > 0
+    gap = d["imagined_vs_real"]
+    assert gap["step"] == [0, 1, 2] and len(gap["imagined_catch_prob"]) == 3
+    assert all(0.0 <= v <= 1.0 for v in gap["imagined_catch_prob"] + gap["real_catch_rate"])
+    assert gap["final_gap"] == pytest.approx(gap["imagined_catch_prob"][-1] - gap["real_catch_rate"][-1])
+    if key == "physics":
+        assert d["ball_probe"] is None
+    else:
+        probe = d["ball_probe"]
+        assert set(probe) >= {"final_prob_with_ball", "final_prob_without_ball", "value_with_ball", "value_without_ball"}
+    if key == "neural_field":
+        wm = d["world_model_error"]
+        assert wm["policy_episodes_blind_mse"] > 0 and wm["babbling_blind_mse"] > 0
+    else:
+        assert d["world_model_error"] is None
+
+
+def test_settings_can_be_chosen_on_validation_episodes(tmp_path, cache):
+    cfg = tiny_config("physics", [f"extra.eval_episodes_seed={catching.VALIDATION_EPISODES_SEED}",
+                                  "extra.policy.steps=1"])
+    out = catching.run(cfg, tmp_path / "val", progress=False)
+    assert out["eval_episodes_seed"] == catching.VALIDATION_EPISODES_SEED != EVAL_EPISODES_SEED
+    with np.load(tmp_path / "val" / "rollouts.npz") as z:
+        world = make_world("arm", **WORLD)
+        assert np.array_equal(z["eval_start_states"],
+                              catching.evaluation_starts(world, 6, catching.VALIDATION_EPISODES_SEED).numpy())

@@ -74,6 +74,8 @@ EVAL_BATCH = 64
 # The catch predictor's held-out episodes: a fixed seed beside nfwm.data's held-out ones, which
 # no training set reaches (those use derive_seed of the run's small seed).
 CATCH_TEST_SEED = datasets.TEST_SEED + 17
+# The validation episodes every setting of the presets was chosen on (extra.eval_episodes_seed).
+VALIDATION_EPISODES_SEED = 777_777
 
 
 # ---------------------------------------------------------------------------------- settings
@@ -92,11 +94,23 @@ class CatchPredictorSettings:
     """Episodes per minibatch."""
     lr: float = 1e-3
     """Peak learning rate (the run's train.lr_schedule and warmup apply)."""
+    grad_clip: float = 1.0
+    """Its own gradient-norm clip (0 = off); never the world model's."""
     target: Literal["caught", "soft_catch"] = "caught"
     """What it learns to predict at each step t, from the real simulator: "caught" (the
     paper's: 0/1, caught by t) or "soft_catch" (`arm.soft_catch_trace`: the closest approach
     of hand and ball in catching range so far, exp(-d^2 / 2 sigma^2), 1 once caught), a
     graded label whose gradient reaches the policy before its hand is near the ball."""
+    target_sigma_m: float = 0.0
+    """The soft target's length scale sigma, metres (0 = the world's `soft_catch_sigma_m`).
+    Near the catch radius a near miss scores well under a catch."""
+    counterfactual_balls: int = 0
+    """Ball-counterfactual replays per exploratory episode: its arm start and its command
+    sequence re-simulated with a re-drawn ball, labelled by the simulator. The commands then
+    no longer depend on the ball, so the style of motion stops predicting the label."""
+    ball_removed_fraction: float = 0.0
+    """Ball-removed replays, as a fraction of n_episodes: an episode's arm start and commands
+    re-simulated with the ball out of the scene (label 0 at every step)."""
     channels: tuple = (8, 16, 16)
     """Output maps of its stride-2 convolutions."""
     feature_dim: int = 64
@@ -131,6 +145,8 @@ class PolicySettings:
     """Imagined episodes per minibatch."""
     lr: float = 1e-3
     """Peak learning rate."""
+    grad_clip: float = 1.0
+    """Its own gradient-norm clip (0 = off); never the world model's."""
     eval_every: int = 50
     """Real catch rate on the evaluation episodes every this many steps (and at the end)."""
     segment_steps: int = 0
@@ -153,6 +169,9 @@ class CatchingSettings:
 
     eval_episodes: int = 100
     """Real-simulator evaluation episodes (the paper: 100)."""
+    eval_episodes_seed: int = datasets.EVAL_EPISODES_SEED
+    """Seed of the evaluation episodes' start states. Settings are chosen with another seed
+    (the validation episodes, `VALIDATION_EPISODES_SEED`), never on the reported ones."""
     figure_episodes: int = 4
     """Evaluation episodes whose deployed trajectories go to rollouts.npz."""
     analysis_sequences: int = 16
@@ -225,6 +244,17 @@ def settings(cfg: RunConfig) -> CatchingSettings:
     mix = (cp.mix_babble, cp.mix_scripted, cp.mix_offset, cp.mix_hold)
     if min(mix) < 0 or sum(mix) <= 0:
         raise NfwmError(f"extra.catch_predictor.mix_* = {mix} are invalid: must be >= 0 with a positive sum")
+    if cp.counterfactual_balls < 0:
+        raise NfwmError(f"extra.catch_predictor.counterfactual_balls={cp.counterfactual_balls} is out of range: must be >= 0")
+    if not 0 <= cp.ball_removed_fraction <= 4:
+        raise NfwmError(f"extra.catch_predictor.ball_removed_fraction={cp.ball_removed_fraction} is out of range: "
+                        "must be in [0, 4]")
+    if cp.target_sigma_m < 0:
+        raise NfwmError(f"extra.catch_predictor.target_sigma_m={cp.target_sigma_m} is out of range: must be >= 0 "
+                        "(0 = the world's soft_catch_sigma_m)")
+    for key, value in (("catch_predictor.grad_clip", cp.grad_clip), ("policy.grad_clip", po.grad_clip)):
+        if value < 0:
+            raise NfwmError(f"extra.{key}={value} is out of range: must be >= 0 (0 = off)")
     if po.action_reg < 0:
         raise NfwmError(f"extra.policy.action_reg={po.action_reg} is out of range: must be >= 0")
     if min(cp.scripted_noise_max, cp.scripted_delay_max_s, cp.offset_max_m) < 0:
@@ -332,6 +362,44 @@ def exploratory_episodes(world: World, n: int, seed: int, n_observed: int, s: Ca
     return datasets.cat_rollouts(parts)
 
 
+# A removed ball is put this far to the side: it renders as nothing and can never be caught.
+BALL_REMOVED_X_M = 1.0e3
+
+
+def replay(world: World, rollout: Rollout, ball: Tensor) -> Rollout:
+    """The episodes' arm starts and command sequences re-simulated with other balls.
+
+    ball (N, 4): the start x, y (m), vx, vy (m/s) of each replay's ball. The commands are
+    replayed open loop, so in a replay they no longer depend on where the ball is."""
+    state = rollout.states[:, 0].clone()  # (N, S)
+    state[:, arm.BALL_X:arm.BALL_VY + 1] = ball
+    state[:, arm.CAUGHT] = 0.0
+    return world.simulate(len(state), rollout.states.shape[1], torch.Generator(), actions=rollout.motors, state=state)
+
+
+def without_ball(world: World, rollout: Rollout) -> Rollout:
+    """The same arm motion with the ball out of the scene (label 0 at every step)."""
+    ball = rollout.states[:, 0, arm.BALL_X:arm.BALL_VY + 1].clone()  # (N, 4)
+    ball[:, 0], ball[:, 2] = BALL_REMOVED_X_M, 0.0
+    return replay(world, rollout, ball)
+
+
+def predictor_episodes(world: World, n: int, seed: int, n_observed: int, s: CatchPredictorSettings) -> Rollout:
+    """The catch predictor's real episodes: n exploratory episodes, then `counterfactual_balls`
+    replays of each with a re-drawn ball, then ball-removed replays of the first
+    round(ball_removed_fraction * n) (cycling through them when the fraction exceeds 1)."""
+    episodes = exploratory_episodes(world, n, seed, n_observed, s)
+    parts = [episodes]
+    gen = torch.Generator().manual_seed(int(seed) + 1)
+    for _ in range(s.counterfactual_balls):
+        ball = world.initial_state(n, gen)[:, arm.BALL_X:arm.BALL_VY + 1]  # (n, 4) re-drawn balls
+        parts.append(replay(world, episodes, ball))
+    n_removed = round(s.ball_removed_fraction * n)
+    if n_removed:
+        parts.append(without_ball(world, episodes[torch.arange(n_removed) % n]))
+    return datasets.cat_rollouts(parts)
+
+
 def episode_starts(world: World, n: int, seed: int, n_observed: int) -> "EpisodeStarts":
     """The first n_observed + 1 real frames and states of n episodes under the hold command."""
     gen = torch.Generator().manual_seed(int(seed))
@@ -415,12 +483,15 @@ def views_of(world_model, rollout: Rollout, n_observed: int, device) -> Tensor:
 # ------------------------------------------------------------------------------ stage runner
 
 def stage_config(cfg: RunConfig, name: str, kwargs: dict, *, steps: int, batch_size: int, lr: float,
-                 n_train: int, seq_len: int, eval_every: int, extra: dict, upstream: str) -> RunConfig:
+                 grad_clip: float, n_train: int, seq_len: int, eval_every: int, extra: dict,
+                 upstream: str) -> RunConfig:
     """The RunConfig `fit` trains one stage with: the run's schedule and cadence, the stage's own
-    model, data sizes, steps, batch and lr, no horizon curriculum, and the hash of the stage it
-    builds on (so a checkpoint trained on another upstream model is refused)."""
+    model, data sizes, steps, batch, lr and gradient clip (a world model's tight clip is its own
+    recipe, never inherited), no horizon curriculum, and the hash of the stage it builds on (so a
+    checkpoint trained on another upstream model is refused)."""
     t = cfg.train
-    train = dataclasses.replace(t, steps=steps, batch_size=batch_size, lr=lr, warmup_steps=min(t.warmup_steps, steps),
+    train = dataclasses.replace(t, steps=steps, batch_size=batch_size, lr=lr, grad_clip=grad_clip,
+                                warmup_steps=min(t.warmup_steps, steps),
                                 horizon_ramp_steps=0, horizon_start=1, eval_every=eval_every,
                                 checkpoint_every=min(t.checkpoint_every, steps))
     data = dataclasses.replace(cfg.data, n_train=n_train, seq_len=seq_len)
@@ -459,10 +530,12 @@ def run_stage(model, scfg: RunConfig, stage_dir: Path, make_data, device, eval_f
 
 # ------------------------------------------------------------------------------------ helpers
 
-def catch_targets(world: World, rollout: Rollout, target: str) -> Tensor:
-    """(N, T) the catch predictor's per-step targets of real episodes: caught-by-t or the soft trace."""
+def catch_targets(world: World, rollout: Rollout, target: str, sigma_m: float = 0.0) -> Tensor:
+    """(N, T) the catch predictor's per-step targets of real episodes: caught-by-t, or the soft
+    trace with length scale sigma_m (0 = the world's soft_catch_sigma_m)."""
     if target == "soft_catch":
-        return world.soft_catch_trace(rollout.states)
+        params = dataclasses.replace(world.params, soft_catch_sigma_m=sigma_m) if sigma_m > 0 else world.params
+        return arm.soft_catch_trace(rollout.states, params)
     return rollout.caught.float()
 
 
@@ -561,7 +634,7 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     cs = s.catch_predictor
     cp_kwargs = dict(channels=list(cs.channels), feature_dim=cs.feature_dim, hidden_dim=cs.hidden_dim)
     cp_cfg = stage_config(cfg, "catch_predictor", cp_kwargs, steps=cs.steps, batch_size=cs.batch_size, lr=cs.lr,
-                          n_train=cs.n_episodes, seq_len=T, eval_every=0,
+                          grad_clip=cs.grad_clip, n_train=cs.n_episodes, seq_len=T, eval_every=0,
                           extra={"catch_predictor": dataclasses.asdict(cs)}, upstream=config_hash(wm_cfg))
     predictor, cp_out = None, None
     if scorer == "catch_predictor":
@@ -573,7 +646,7 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     hold = hold_command(world.params)
     po_kwargs = dict(channels=list(ps.channels), feature_dim=ps.feature_dim, hidden_dim=ps.hidden_dim)
     po_cfg = stage_config(cfg, "policy", po_kwargs, steps=ps.steps, batch_size=ps.batch_size, lr=ps.lr,
-                          n_train=ps.n_starts, seq_len=n_obs + 1, eval_every=ps.eval_every,
+                          grad_clip=ps.grad_clip, n_train=ps.n_starts, seq_len=n_obs + 1, eval_every=ps.eval_every,
                           extra={"policy": dataclasses.asdict(ps), "scorer": scorer, "episode_steps": T},
                           upstream=config_hash(cp_cfg if predictor is not None else wm_cfg))
     torch.manual_seed(derive_seed(cfg.seed, "policy", "init"))
@@ -582,14 +655,18 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     trainer = PolicyTrainer(policy, simulator, hold, T, catch_predictor=predictor, scorer=scorer,
                             soft_catch_fn=world.soft_catch_score, segment_steps=ps.segment_steps,
                             action_reg=ps.action_reg, objective=ps.objective).to(device)
-    starts = evaluation_starts(world, s.eval_episodes).to(device)
+    starts = evaluation_starts(world, s.eval_episodes, s.eval_episodes_seed).to(device)
+    start_views = starts_of(world, starts, n_obs)
 
     def real_rate(m: PolicyTrainer) -> dict:
+        # The real rate and, from the same starts, what the frozen simulator and scorer expect:
+        # their gap over training is the policy exploiting its simulator (never used to stop).
         m.eval()
         controller = PolicyController(m.policy, hold.to(device), n_obs)
-        return {"real_catch_rate": catch_rate(deploy(world, controller, starts))}
+        return {"real_catch_rate": catch_rate(deploy(world, controller, starts)),
+                "imagined_catch_prob": imagined_catch_prob(m, start_views, n_obs, device)}
 
-    initial_rate = real_rate(trainer)["real_catch_rate"]  # the untrained policy (fit's curve starts after step 1)
+    initial = real_rate(trainer)  # the untrained policy (fit's curve starts after step 1)
     po_log, wall["policy"] = _timed(lambda: run_stage(
         trainer, po_cfg, run_dir / "policy",
         lambda: episode_starts(world, ps.n_starts, derive_seed(cfg.seed, "policy_starts"), n_obs),
@@ -601,10 +678,16 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     deployed = deploy(world, PolicyController(policy, hold.to(device), n_obs), starts).to("cpu")
     scripted = deploy(world, arm.scripted_catch_controller(world.params), starts).to("cpu")
     wall["deploy"] = time.perf_counter() - t0
-    curve = _policy_curve(run_dir / "policy", initial_rate)
+    curve = _policy_curve(run_dir / "policy", initial)
     po_out = {"n_params": count_parameters(policy), "scorer": scorer, "final_loss": _final_loss(po_log),
               "final_catch_value": curve["catch_value"][-1] if curve["catch_value"] else None,
               "curve": curve, "train": po_log}
+    diagnostics = policy_diagnostics(world, world_model, predictor, deployed, test, n_obs, device)
+    diagnostics["imagined_vs_real"] = {
+        "step": curve["eval_step"], "imagined_catch_prob": curve["imagined_catch_prob"],
+        "real_catch_rate": curve["real_catch_rate"],
+        "final_gap": (curve["imagined_catch_prob"][-1] - curve["real_catch_rate"][-1]
+                      if curve["imagined_catch_prob"][-1] is not None else None)}
 
     # ---- rollouts.npz, then metrics.json (last) ---------------------------------------------
     arrays = _rollout_arrays(test, world_model, n_obs, s, deployed, device)
@@ -614,12 +697,86 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
         "preset": cfg.preset, "n_observed": n_obs, "episode_steps": T, "frame": list(world.frame_shape[1:]),
         "catch_rate": catch_rate(deployed), "n_episodes": int(len(starts)),
         "n_caught": int(deployed.caught[:, -1].sum()),
-        "eval_episodes_seed": datasets.EVAL_EPISODES_SEED,
-        "references": {"scripted_catch_rate": catch_rate(scripted), "untrained_policy_catch_rate": initial_rate},
-        "world_model": wm_out, "catch_predictor": cp_out, "policy": po_out,
+        "eval_episodes_seed": s.eval_episodes_seed,
+        "references": {"scripted_catch_rate": catch_rate(scripted),
+                       "untrained_policy_catch_rate": initial["real_catch_rate"]},
+        "world_model": wm_out, "catch_predictor": cp_out, "policy": po_out, "diagnostics": diagnostics,
         "wall_time_s": wall, "device": str(device), "config": to_dict(cfg),
     }
     atomic_write_json(run_dir / "metrics.json", out)
+    return out
+
+
+# ---------------------------------------------------------------------------------- diagnostics
+
+def starts_of(world: World, starts: Tensor, n_observed: int) -> "EpisodeStarts":
+    """The first n_observed + 1 real frames and states from start states (N, S) under the hold command."""
+    hold = hold_command(world.params).to(starts).expand(len(starts), n_observed + 1, -1).contiguous()
+    r = world.simulate(len(starts), n_observed + 1, torch.Generator(), actions=hold, state=starts)
+    return EpisodeStarts(frames=r.frames, states=r.states)
+
+
+@torch.no_grad()
+def imagined_catch_prob(trainer: PolicyTrainer, starts: "EpisodeStarts", n_observed: int, device) -> float:
+    """Mean over imagined episodes from `starts` of what the frozen scorer expects at the end: the
+    predicted P(caught by the last step), or the soft catch score for the "soft_catch" scorer."""
+    total = 0.0
+    for i in range(0, len(starts.frames), EVAL_BATCH):
+        out = trainer.rollout(starts.frames[i:i + EVAL_BATCH].to(device), starts.states[i:i + EVAL_BATCH].to(device),
+                              n_observed)
+        if trainer.scorer == "soft_catch":
+            final = trainer.soft_catch_fn(out["states"])  # (b,)
+        else:
+            final = torch.sigmoid(trainer.catch_predictor(out["views"])[:, -1])  # (b,)
+        total += float(final.float().sum())
+    return total / len(starts.frames)
+
+
+@torch.no_grad()
+def ball_probe(predictor: CatchPredictor, world: World, world_model, episodes: Rollout, n_observed: int,
+               device) -> dict:
+    """What the frozen predictor says of the same arm motion with and without the ball.
+
+    The episodes' commands are replayed with the ball removed; the world model (or nothing,
+    for a predictor of real frames) turns both versions into the views the predictor reads.
+    A predictor fit to train a policy scores the ball-removed motion near 0 (no catch is
+    possible); one that scores it like the real motion has learned the style of motion, not
+    the catch, and a policy trained on it need not go near the ball."""
+    removed = without_ball(world, episodes.to("cpu"))
+    out = {}
+    for key, rollout in (("with_ball", episodes), ("without_ball", removed)):
+        views = views_of(world_model, rollout, n_observed, device)
+        prob = torch.cat([torch.sigmoid(predictor(views[i:i + EVAL_BATCH].to(device))).cpu()
+                          for i in range(0, len(views), EVAL_BATCH)])  # (N, T)
+        out[f"final_prob_{key}"] = float(prob[:, -1].mean())
+        out[f"value_{key}"] = float(prob.mean())
+    out["final_prob_ratio"] = out["final_prob_without_ball"] / max(out["final_prob_with_ball"], 1e-12)
+    return out
+
+
+def action_diversity(motors: Tensor, n_observed: int) -> float:
+    """Std across episodes of the commands (N, T, 4), over the steps a controller drives, averaged over steps
+    and commands: near 0 when one stereotyped motion serves every ball."""
+    return float(motors[:, n_observed - 1:-1].std(dim=0).mean())
+
+
+def policy_diagnostics(world: World, world_model, predictor, deployed: Rollout, babbling: Rollout, n_observed: int,
+                       device) -> dict:
+    """The standing diagnostics of a catching run, on its deployed episodes (docs/catching.md)."""
+    out = {"action_diversity": {"policy": action_diversity(deployed.motors, n_observed),
+                                "babbling": action_diversity(babbling.motors, n_observed)},
+           "ball_probe": None, "world_model_error": None}
+    if predictor is not None:
+        out["ball_probe"] = ball_probe(predictor, world, world_model, deployed, n_observed, device)
+    if world_model is not None:
+        def blind_mse(r: Rollout) -> float:
+            p = views_of(world_model, r, n_observed, device)[:, n_observed:]
+            return float(((p - r.frames[:, n_observed:]) ** 2).mean())
+
+        out["world_model_error"] = {"policy_episodes_blind_mse": blind_mse(deployed),
+                                    "babbling_blind_mse": blind_mse(babbling)}
+        out["world_model_error"]["ratio"] = (out["world_model_error"]["policy_episodes_blind_mse"]
+                                             / out["world_model_error"]["babbling_blind_mse"])
     return out
 
 
@@ -630,16 +787,18 @@ def _catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, de
     predictor = CatchPredictor(world.frame_shape, **cp_cfg.model.kwargs).to(device)
     (test, test_views), t_test = _timed(lambda: _labelled(world, cs.n_test_episodes, CATCH_TEST_SEED, n_obs, cs,
                                                           world_model, device))
-    test_caught, test_targets = test.caught.float(), catch_targets(world, test, cs.target)
+    test_caught, test_targets = test.caught.float(), catch_targets(world, test, cs.target, cs.target_sigma_m)
 
     def train_data() -> LabelledViews:
-        rollout, views = _labelled(world, cs.n_episodes, derive_seed(cfg.seed, "catch_episodes"), n_obs, cs,
-                                   world_model, device)
+        rollout = predictor_episodes(world, cs.n_episodes, derive_seed(cfg.seed, "catch_episodes"), n_obs, cs)
+        views = views_of(world_model, rollout, n_obs, device)
         # Kept beside the checkpoint: a resumed run reports it without rebuilding the data.
         atomic_write_json(cp_dir / "data.json", {
-            "n_episodes": len(rollout.frames), "catch_fraction": catch_rate(rollout),
-            "caught_fraction_of_steps": float(rollout.caught.float().mean()), "target": cs.target})
-        return LabelledViews(frames=views, labels=catch_targets(world, rollout, cs.target))
+            "n_episodes": len(rollout.frames), "n_exploratory": cs.n_episodes,
+            "counterfactual_balls": cs.counterfactual_balls, "ball_removed_fraction": cs.ball_removed_fraction,
+            "catch_fraction": catch_rate(rollout), "caught_fraction_of_steps": float(rollout.caught.float().mean()),
+            "target": cs.target, "target_sigma_m": cs.target_sigma_m or world.params.soft_catch_sigma_m})
+        return LabelledViews(frames=views, labels=catch_targets(world, rollout, cs.target, cs.target_sigma_m))
 
     log, t_train = _timed(lambda: run_stage(predictor, cp_cfg, cp_dir, train_data, device,
                                             lambda m: catch_accuracy(m, test_views, test_caught, test_targets, device),
@@ -647,6 +806,7 @@ def _catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, de
     predictor.eval().requires_grad_(False)
     out = {"n_params": count_parameters(predictor), "final_loss": _final_loss(log),
            "test": catch_accuracy(predictor, test_views, test_caught, test_targets, device), "target": cs.target,
+           "test_ball_probe": ball_probe(predictor, world, world_model, test, n_obs, device),
            "test_catch_fraction": catch_rate(test), "train_data": _read_json(cp_dir / "data.json"),
            "reads": "real frames" if physics else "world-model reconstructions", "train": log}
     return predictor, out, t_test, t_train
@@ -684,14 +844,16 @@ def _final_loss(log: dict) -> Optional[float]:
     return stages[list(stages)[-1]]["final_loss"] if stages else None
 
 
-def _policy_curve(policy_dir: Path, initial_rate: float) -> dict:
-    """The Figure 4 curve from policy/metrics.jsonl: catch_value per logged step, real catch rate per evaluation."""
+def _policy_curve(policy_dir: Path, initial: dict) -> dict:
+    """The Figure 4 curve from policy/metrics.jsonl: catch_value per logged step; per evaluation the
+    real catch rate and the imagined probability of a catch from the same starts."""
     from ..io import read_jsonl
 
     rows = read_jsonl(policy_dir / "metrics.jsonl")
-    evals = [(0, initial_rate)] + [(r["step"], r["eval"]["real_catch_rate"]) for r in rows if "eval" in r]
+    evals = [(0, initial)] + [(r["step"], r["eval"]) for r in rows if "eval" in r]
     return {"step": [r["step"] for r in rows], "catch_value": [r.get("catch_value") for r in rows],
-            "eval_step": [e[0] for e in evals], "real_catch_rate": [e[1] for e in evals]}
+            "eval_step": [e[0] for e in evals], "real_catch_rate": [e[1]["real_catch_rate"] for e in evals],
+            "imagined_catch_prob": [e[1].get("imagined_catch_prob") for e in evals]}
 
 
 def _rollout_arrays(test: Rollout, world_model, n_obs: int, s: CatchingSettings, deployed: Rollout, device) -> dict:
