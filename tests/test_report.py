@@ -152,7 +152,10 @@ def build_runs(root: Path, seeds=SEEDS, skip: tuple = (), conv_lstm: bool = Fals
                      "eval_step": [0, 20, 30], "real_catch_rate": [0.05, rates[i] / 2, rates[i]]}
             atomic_write_json(d / "metrics.json", {
                 "experiment": "catching", "world": "arm", "model": model, "seed": seed,
-                "catch_rate": rates[i], "n_episodes": 100, "world_model": wm, "policy": {"curve": curve}})
+                "catch_rate": rates[i], "n_episodes": 100, "world_model": wm, "policy": {"curve": curve},
+                "diagnostics": {"ball_probe": None if model == "physics" else
+                                {"final_prob_with_ball": 0.9, "final_prob_without_ball": 0.01 * (seed + 1)},
+                                "imagined_vs_real": {"final_gap": 0.1 * seed}}})
     return root
 
 
@@ -347,3 +350,13 @@ def test_training_precision_counts_every_trained_stage_of_the_finished_runs():
     }
     assert report.training_precisions(metrics_by) == {"bfloat16": 5, "float32": 2}
     assert report.training_precisions({}) == {}
+
+
+def test_report_lists_the_standing_catching_diagnostics_per_seed(full):
+    diag = full[2]["beyond_paper"]["catching"]["diagnostics"]
+    assert diag["neural_field"]["P(catch) ball removed"] == {"0": 0.01, "1": 0.02, "2": 0.03}
+    assert diag["physics"]["P(catch) ball removed"] == {}
+    assert diag["vae_lstm"]["imagined - real"]["2"] == pytest.approx(0.2)
+    md = full[1]["report"].read_text()
+    assert "### Catching: standing diagnostics" in md
+    assert "| neural field | 1 |" in md.lower() or "| Neural field | 1 |" in md

@@ -123,6 +123,29 @@ def per_seed(metrics_by_seed: dict[int, dict], key: str) -> dict[int, float]:
 # --------------------------------------------------------------------------- statistics
 
 
+# The standing diagnostics of every catching run (metrics.json "diagnostics", docs/catching.md):
+# a column name and the dotted key it reads.
+DIAGNOSTICS = (
+    ("catch rate", "catch_rate"),
+    ("predictor AUC", "catch_predictor.test.final_auc"),
+    ("P(catch) with ball", "diagnostics.ball_probe.final_prob_with_ball"),
+    ("P(catch) ball removed", "diagnostics.ball_probe.final_prob_without_ball"),
+    ("imagined - real", "diagnostics.imagined_vs_real.final_gap"),
+    ("WM MSE policy / babbling", "diagnostics.world_model_error.ratio"),
+    ("action std policy", "diagnostics.action_diversity.policy"),
+    ("action std babbling", "diagnostics.action_diversity.babbling"),
+)
+
+
+def catching_diagnostics(metrics_by: dict) -> dict:
+    """{model: {column: {seed: value}}} of the catching runs' standing diagnostics."""
+    out = {}
+    for (experiment, _, model), by_seed in sorted(metrics_by.items()):
+        if experiment == "catching":
+            out[model] = {name: per_seed(by_seed, key) for name, key in DIAGNOSTICS}
+    return out
+
+
 def finite(x) -> bool:
     return x is not None and isinstance(x, (int, float)) and math.isfinite(x)
 
@@ -301,6 +324,7 @@ def analyse(runs_dir: str | Path, n_boot: int = N_BOOT, seeds: Optional[list[int
                                      seed=BOOT_SEED) if rates[model] and rates["physics"] else {"low": float("nan"), "high": float("nan")})
             beyond["catching"]["models"][model]["transfer_efficiency"] = catch[model]["transfer_efficiency"]
             beyond["catching"]["models"][model]["transfer_efficiency_ci"] = [ci["low"], ci["high"]]
+    beyond["catching"]["diagnostics"] = catching_diagnostics(metrics_by)
     catch["nf_vs_vae"] = stats.mann_whitney(rates["neural_field"], rates["vae_lstm"])
     catch["nf_vs_physics"] = stats.mann_whitney(rates["neural_field"], rates["physics"])
     for other in rates:
@@ -578,6 +602,14 @@ def render_markdown(a: dict, runs_dir: Path, figures: dict) -> str:
     for model, d in beyond["catching"]["world_models"].items():
         L.append(f"| {LABELS.get(model, model)} | {d['n']} | {with_ci(d['median'], d['median_ci'], g)} | {g(d['iqm'])} | "
                  f"{g(d['references']['empty_frame'])} | {g(d['references']['last_observed'])} |")
+    L += ["", "### Catching: standing diagnostics (per seed; docs/catching.md)", "",
+          "| model | seed | " + " | ".join(name for name, _ in DIAGNOSTICS) + " |",
+          "|---|---|" + "---|" * len(DIAGNOSTICS)]
+    for model, cols in beyond["catching"].get("diagnostics", {}).items():
+        seeds = sorted({seed for by in cols.values() for seed in by})
+        for seed in seeds:
+            cells = [g(cols[name].get(seed), 3) if seed in cols[name] else "-" for name, _ in DIAGNOSTICS]
+            L.append(f"| {LABELS.get(model, model)} | {seed} | " + " | ".join(cells) + " |")
     bsb = beyond["body_schema"]
     L += ["", f"### Body schema: selectivity per seed (steps: {bsb['steps']})", "",
           "| channel | n | median [95% CI] | IQM | mean | Wilcoxon W+ | one-sided p |", "|---|---|---|---|---|---|---|"]
