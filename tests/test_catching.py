@@ -178,6 +178,20 @@ def test_loss_is_minus_the_mean_predicted_catch_probability_plus_the_action_regu
     assert out["views"].shape == (4, world.params.episode_steps, *world.frame_shape)
 
 
+def test_smoothness_term_is_the_mean_squared_change_of_the_driven_commands():
+    world = tiny_world()
+    field, predictor, policy, starts = tiny_parts(world)
+    plain = trainer_for(world, field, predictor, policy, action_reg=0.5)
+    smooth = trainer_for(world, field, predictor, policy, action_reg=0.5, smoothness_reg=2.0)
+    base, _ = plain.stage_loss("policy", starts.frames, starts.states, N_OBS)
+    loss, logs = smooth.stage_loss("policy", starts.frames, starts.states, N_OBS)
+    a = smooth.rollout(starts.frames, starts.states, N_OBS)["actions"][:, N_OBS - 1:]  # driven steps only
+    jerk = (a[:, 1:] - a[:, :-1]).pow(2).mean()
+    assert torch.allclose(loss, base + 2.0 * jerk) and logs["smoothness"] == pytest.approx(jerk.item())
+    with pytest.raises(ValueError, match="smoothness_reg"):
+        trainer_for(world, field, predictor, policy, smoothness_reg=-1.0)
+
+
 def test_time_checkpointing_gives_the_same_gradient():
     world = tiny_world()
     field, predictor, policy, starts = tiny_parts(world)

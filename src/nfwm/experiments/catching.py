@@ -155,6 +155,8 @@ class PolicySettings:
     """What is maximised: the timestep-averaged predicted catch probability (the paper's) or its log."""
     action_reg: float = 0.01
     """Weight of the mean squared pre-activation of the commands (keeps sigmoid and tanh out of saturation)."""
+    smoothness_reg: float = 0.0
+    """Weight of the mean squared change of the commands from one driven step to the next."""
     channels: tuple = (8, 16, 16)
     """Output maps of its stride-2 convolutions."""
     feature_dim: int = 64
@@ -255,8 +257,9 @@ def settings(cfg: RunConfig) -> CatchingSettings:
     for key, value in (("catch_predictor.grad_clip", cp.grad_clip), ("policy.grad_clip", po.grad_clip)):
         if value < 0:
             raise NfwmError(f"extra.{key}={value} is out of range: must be >= 0 (0 = off)")
-    if po.action_reg < 0:
-        raise NfwmError(f"extra.policy.action_reg={po.action_reg} is out of range: must be >= 0")
+    if po.action_reg < 0 or po.smoothness_reg < 0:
+        raise NfwmError(f"extra.policy.action_reg={po.action_reg} and smoothness_reg={po.smoothness_reg} "
+                        "must be >= 0")
     if min(cp.scripted_noise_max, cp.scripted_delay_max_s, cp.offset_max_m) < 0:
         raise NfwmError("extra.catch_predictor.scripted_noise_max, scripted_delay_max_s and offset_max_m must be >= 0")
     if cp.batch_size > cp.n_episodes:
@@ -654,7 +657,8 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     simulator = PhysicsSimulator(world) if physics else WorldModelSimulator(world_model)
     trainer = PolicyTrainer(policy, simulator, hold, T, catch_predictor=predictor, scorer=scorer,
                             soft_catch_fn=world.soft_catch_score, segment_steps=ps.segment_steps,
-                            action_reg=ps.action_reg, objective=ps.objective).to(device)
+                            action_reg=ps.action_reg, objective=ps.objective,
+                            smoothness_reg=ps.smoothness_reg).to(device)
     starts = evaluation_starts(world, s.eval_episodes, s.eval_episodes_seed).to(device)
     start_views = starts_of(world, starts, n_obs)
 

@@ -29,6 +29,7 @@ Loss (stage "policy"), the paper's objective "maximise predicted catch probabili
 
     p_{b,t} = sigmoid(catch_predictor(v_{b,0..t}))      predicted P(caught by step t)
     loss    = -mean_{b,t} p_{b,t} + action_reg * mean_{b, t >= n_obs - 1, i} u_{b,t,i}^2
+              [+ smoothness_reg * mean_{b, t >= n_obs, i} (a_{b,t,i} - a_{b,t-1,i})^2]
 
 with u the policy's pre-activations (the inputs of the sigmoid and tanh) on the steps it
 drives. The first term is the timestep-averaged predicted catch probability (logged as
@@ -228,7 +229,7 @@ class PolicyTrainer(nn.Module):
     def __init__(self, policy: Policy, simulator, hold: Tensor, episode_steps: int,
                  catch_predictor: Optional[CatchPredictor] = None, scorer: str = "catch_predictor",
                  soft_catch_fn=None, segment_steps: int = 0, action_reg: float = 0.01,
-                 objective: str = "mean_prob"):
+                 objective: str = "mean_prob", smoothness_reg: float = 0.0):
         """
         policy: the network trained.
         simulator: a WorldModelSimulator or PhysicsSimulator; its model is frozen here.
@@ -241,12 +242,17 @@ class PolicyTrainer(nn.Module):
         action_reg: weight of the mean squared pre-activation of the policy's commands in the loss.
         objective: "mean_prob" (the paper's: mean over steps of the predicted probability) or
             "mean_log_prob" (mean of its log, whose gradient does not vanish where p is near 0).
+        smoothness_reg: weight of the mean squared change of the commands between consecutive
+            steps the policy drives (keeps its motion as smooth as the babbling the world model
+            learned from).
         """
         super().__init__()
         if objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
         if not action_reg >= 0:
             raise ValueError(f"action_reg must be >= 0, got {action_reg!r}")
+        if not smoothness_reg >= 0:
+            raise ValueError(f"smoothness_reg must be >= 0, got {smoothness_reg!r}")
         if scorer not in SCORERS:
             raise ValueError(f"scorer must be one of {SCORERS}, got {scorer!r}")
         if scorer == "catch_predictor" and catch_predictor is None:
@@ -257,6 +263,7 @@ class PolicyTrainer(nn.Module):
         self.hparams = dict(policy.hparams)
         self.scorer, self.episode_steps, self.segment_steps = scorer, int(episode_steps), int(segment_steps)
         self.soft_catch_fn, self.action_reg, self.objective = soft_catch_fn, float(action_reg), objective
+        self.smoothness_reg = float(smoothness_reg)
         self.register_buffer("hold", hold.detach().clone(), persistent=False)
         # Held in a plain dict, which nn.Module does not register: the frozen parts stay outside
         # parameters(), state_dict() and .to(); their device is set by whoever builds them.
@@ -312,7 +319,12 @@ class PolicyTrainer(nn.Module):
         drive = out["raw"][:, n_observed - 1:]  # (B, T - n_observed, 4): the steps the policy drives
         reg = drive.pow(2).mean()
         loss = -objective.mean() + self.action_reg * reg
-        return loss, {"catch_value": value.mean().item(), "action_reg": reg.item(), **logs}
+        logs = {"catch_value": value.mean().item(), "action_reg": reg.item(), **logs}
+        if self.smoothness_reg > 0:
+            jerk = out["actions"][:, n_observed - 1:].diff(dim=1).pow(2).mean()  # consecutive commands
+            loss = loss + self.smoothness_reg * jerk
+            logs["smoothness"] = jerk.item()
+        return loss, logs
 
     def _check_stage(self, stage: str) -> None:
         if stage not in self.stages():
