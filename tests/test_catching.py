@@ -539,3 +539,21 @@ def test_settings_can_be_chosen_on_validation_episodes(tmp_path, cache):
         world = make_world("arm", **WORLD)
         assert np.array_equal(z["eval_start_states"],
                               catching.evaluation_starts(world, 6, catching.VALIDATION_EPISODES_SEED).numpy())
+
+
+def test_restarts_keep_the_policy_with_the_best_imagined_value(tmp_path, cache):
+    cfg = tiny_config("physics", ["extra.policy.restarts=3", "extra.policy.selection_starts=4"])
+    out = catching.run(cfg, tmp_path / "run", progress=False)
+    restarts = out["policy"]["restarts"]
+    assert [r["dir"] for r in restarts] == ["policy", "policy_restart1", "policy_restart2"]
+    values = [r["selection_value"] for r in restarts]
+    assert out["policy"]["chosen_restart"] == int(np.argmax(values))
+    for r in restarts:
+        assert checkpoint.read(tmp_path / "run" / r["dir"] / "checkpoint.pt")["complete"]
+    # Different initialisations, and the first restart is the policy a single-restart run trains.
+    states = [checkpoint.read(tmp_path / "run" / r["dir"] / "checkpoint.pt")["model_state"] for r in restarts]
+    assert not torch.equal(states[0]["policy.head.weight"], states[1]["policy.head.weight"])
+    single = catching.run(tiny_config("physics"), tmp_path / "single", progress=False)
+    one = checkpoint.read(tmp_path / "single" / "policy" / "checkpoint.pt")["model_state"]
+    assert torch.equal(one["policy.head.weight"], states[0]["policy.head.weight"])
+    assert single["policy"]["chosen_restart"] == 0

@@ -148,7 +148,12 @@ class PolicySettings:
     grad_clip: float = 1.0
     """Its own gradient-norm clip (0 = off); never the world model's."""
     eval_every: int = 50
-    """Real catch rate on the evaluation episodes every this many steps (and at the end)."""
+    """Real catch rate on the evaluation episodes every this many steps (and at the end); recorded, never used."""
+    restarts: int = 1
+    """Policies trained from different initialisations; the one kept has the highest imagined catch
+    probability on `selection_starts` held-out starts, by the frozen simulator and scorer alone."""
+    selection_starts: int = 64
+    """Held-out training-distribution episode starts (their own seed) the restarts are compared on."""
     segment_steps: int = 0
     """Recompute each run of this many time steps in the backward pass (0 = store all)."""
     objective: Literal["mean_prob", "mean_log_prob"] = "mean_prob"
@@ -235,7 +240,8 @@ def settings(cfg: RunConfig) -> CatchingSettings:
         ("extra.policy.n_starts", po.n_starts, 1), ("extra.policy.steps", po.steps, 1),
         ("extra.policy.batch_size", po.batch_size, 1), ("extra.policy.eval_every", po.eval_every, 0),
         ("extra.policy.segment_steps", po.segment_steps, 0), ("extra.policy.feature_dim", po.feature_dim, 1),
-        ("extra.policy.hidden_dim", po.hidden_dim, 1),
+        ("extra.policy.hidden_dim", po.hidden_dim, 1), ("extra.policy.restarts", po.restarts, 1),
+        ("extra.policy.selection_starts", po.selection_starts, 1),
     ]
     for key, value, minimum in checks:
         if value < minimum:
@@ -647,34 +653,15 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     # ---- stage 3: the policy inside the frozen simulator ------------------------------------
     ps = s.policy
     hold = hold_command(world.params)
-    po_kwargs = dict(channels=list(ps.channels), feature_dim=ps.feature_dim, hidden_dim=ps.hidden_dim)
-    po_cfg = stage_config(cfg, "policy", po_kwargs, steps=ps.steps, batch_size=ps.batch_size, lr=ps.lr,
+    po_cfg = stage_config(cfg, "policy", policy_kwargs(ps), steps=ps.steps, batch_size=ps.batch_size, lr=ps.lr,
                           grad_clip=ps.grad_clip, n_train=ps.n_starts, seq_len=n_obs + 1, eval_every=ps.eval_every,
                           extra={"policy": dataclasses.asdict(ps), "scorer": scorer, "episode_steps": T},
                           upstream=config_hash(cp_cfg if predictor is not None else wm_cfg))
-    torch.manual_seed(derive_seed(cfg.seed, "policy", "init"))
-    policy = Policy(world.frame_shape, **po_kwargs).to(device)
     simulator = PhysicsSimulator(world) if physics else WorldModelSimulator(world_model)
-    trainer = PolicyTrainer(policy, simulator, hold, T, catch_predictor=predictor, scorer=scorer,
-                            soft_catch_fn=world.soft_catch_score, segment_steps=ps.segment_steps,
-                            action_reg=ps.action_reg, objective=ps.objective,
-                            smoothness_reg=ps.smoothness_reg).to(device)
     starts = evaluation_starts(world, s.eval_episodes, s.eval_episodes_seed).to(device)
-    start_views = starts_of(world, starts, n_obs)
-
-    def real_rate(m: PolicyTrainer) -> dict:
-        # The real rate and, from the same starts, what the frozen simulator and scorer expect:
-        # their gap over training is the policy exploiting its simulator (never used to stop).
-        m.eval()
-        controller = PolicyController(m.policy, hold.to(device), n_obs)
-        return {"real_catch_rate": catch_rate(deploy(world, controller, starts)),
-                "imagined_catch_prob": imagined_catch_prob(m, start_views, n_obs, device)}
-
-    initial = real_rate(trainer)  # the untrained policy (fit's curve starts after step 1)
-    po_log, wall["policy"] = _timed(lambda: run_stage(
-        trainer, po_cfg, run_dir / "policy",
-        lambda: episode_starts(world, ps.n_starts, derive_seed(cfg.seed, "policy_starts"), n_obs),
-        device, real_rate, progress))
+    (trainer, policy_dir, restarts), wall["policy"] = _timed(lambda: _policy_stage(
+        cfg, po_cfg, ps, world, simulator, predictor, scorer, starts, run_dir, device, progress))
+    policy, po_log, initial = trainer.policy, restarts[trainer.restart]["train"], restarts[trainer.restart]["initial"]
 
     # ---- deployment in the real simulator, without fine-tuning ------------------------------
     t0 = time.perf_counter()
@@ -682,10 +669,11 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     deployed = deploy(world, PolicyController(policy, hold.to(device), n_obs), starts).to("cpu")
     scripted = deploy(world, arm.scripted_catch_controller(world.params), starts).to("cpu")
     wall["deploy"] = time.perf_counter() - t0
-    curve = _policy_curve(run_dir / "policy", initial)
+    curve = _policy_curve(policy_dir, initial)
     po_out = {"n_params": count_parameters(policy), "scorer": scorer, "final_loss": _final_loss(po_log),
               "final_catch_value": curve["catch_value"][-1] if curve["catch_value"] else None,
-              "curve": curve, "train": po_log}
+              "curve": curve, "train": po_log, "chosen_restart": trainer.restart,
+              "restarts": [{k: v for k, v in r.items() if k != "train"} for r in restarts]}
     diagnostics = policy_diagnostics(world, world_model, predictor, deployed, test, n_obs, device)
     diagnostics["imagined_vs_real"] = {
         "step": curve["eval_step"], "imagined_catch_prob": curve["imagined_catch_prob"],
@@ -782,6 +770,53 @@ def policy_diagnostics(world: World, world_model, predictor, deployed: Rollout, 
         out["world_model_error"]["ratio"] = (out["world_model_error"]["policy_episodes_blind_mse"]
                                              / out["world_model_error"]["babbling_blind_mse"])
     return out
+
+
+def policy_kwargs(ps: PolicySettings) -> dict:
+    return dict(channels=list(ps.channels), feature_dim=ps.feature_dim, hidden_dim=ps.hidden_dim)
+
+
+def _policy_stage(cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, scorer, starts, run_dir: Path,
+                  device, progress):
+    """Stage 3: `policy.restarts` policies from different initialisations, each in its own stage
+    directory (policy/, policy_restart1/, ...), and the one whose imagined catch probability on
+    held-out training-distribution starts is highest, judged by the frozen simulator and scorer
+    alone (never by a real outcome). Returns (its trainer, its directory, a summary per restart)."""
+    n_obs, T, hold = cfg.data.n_observed, world.params.episode_steps, hold_command(world.params)
+    start_views = starts_of(world, starts, n_obs)
+    select = episode_starts(world, ps.selection_starts, derive_seed(cfg.seed, "policy_select"), n_obs)
+
+    def real_rate(m: PolicyTrainer) -> dict:
+        # The real rate and, from the same starts, what the frozen simulator and scorer expect:
+        # their gap over training is the policy exploiting its simulator (never used to stop).
+        m.eval()
+        controller = PolicyController(m.policy, hold.to(device), n_obs)
+        return {"real_catch_rate": catch_rate(deploy(world, controller, starts)),
+                "imagined_catch_prob": imagined_catch_prob(m, start_views, n_obs, device)}
+
+    best, summaries = None, []
+    for r in range(ps.restarts):
+        tags = ("policy", "init") if r == 0 else ("policy", "init", f"restart{r}")
+        torch.manual_seed(derive_seed(cfg.seed, *tags))
+        policy = Policy(world.frame_shape, **policy_kwargs(ps)).to(device)
+        trainer = PolicyTrainer(policy, simulator, hold, T, catch_predictor=predictor, scorer=scorer,
+                                soft_catch_fn=world.soft_catch_score, segment_steps=ps.segment_steps,
+                                action_reg=ps.action_reg, objective=ps.objective,
+                                smoothness_reg=ps.smoothness_reg).to(device)
+        rcfg = po_cfg if r == 0 else dataclasses.replace(po_cfg, extra={**po_cfg.extra, "restart": r})
+        stage_dir = run_dir / ("policy" if r == 0 else f"policy_restart{r}")
+        initial = real_rate(trainer)  # the untrained policy (fit's curve starts after step 1)
+        log = run_stage(trainer, rcfg, stage_dir,
+                        lambda: episode_starts(world, ps.n_starts, derive_seed(cfg.seed, "policy_starts"), n_obs),
+                        device, real_rate, progress)
+        trainer.eval()
+        value = imagined_catch_prob(trainer, select, n_obs, device)
+        summaries.append({"dir": stage_dir.name, "selection_value": value, "initial": initial, "train": log})
+        if best is None or value > summaries[best[0]]["selection_value"]:
+            best = (r, trainer, stage_dir)
+    r, trainer, stage_dir = best
+    trainer.restart = r
+    return trainer, stage_dir, summaries
 
 
 def _catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, device, progress):
