@@ -557,3 +557,35 @@ def test_restarts_keep_the_policy_with_the_best_imagined_value(tmp_path, cache):
     one = checkpoint.read(tmp_path / "single" / "policy" / "checkpoint.pt")["model_state"]
     assert torch.equal(one["policy.head.weight"], states[0]["policy.head.weight"])
     assert single["policy"]["chosen_restart"] == 0
+
+
+def test_log_soft_catch_score_is_the_log_of_the_score_and_keeps_its_gradient_far_away():
+    world = make_world("arm", height=23, width=60, dt_s=0.02, episode_steps=24, substeps=1, soft_catch_sigma_m=0.1)
+    r = catching.exploratory_episodes(world, 32, seed=4, n_observed=N_OBS, s=catching.CatchPredictorSettings())
+    score, log_score = world.soft_catch_score(r.states), world.soft_catch_log_score(r.states)
+    near = score > 1e-30
+    assert torch.allclose(torch.log(score[near]), log_score[near], atol=1e-4)
+    assert (log_score[r.caught[:, -1]] == 0).all()
+    # Far from the ball the score's gradient underflows; the log score's does not.
+    states = r.states.clone().requires_grad_(True)
+    far = states.clone()
+    far_states = torch.cat([far[..., :4], far[..., 4:5] + 5.0, far[..., 5:]], dim=-1)  # every ball 5 m to the side
+    g_log, = torch.autograd.grad(world.soft_catch_log_score(far_states).sum(), states)
+    g, = torch.autograd.grad(world.soft_catch_score(far_states).sum(), states)
+    assert float(g.abs().sum()) == 0.0 and float(g_log[..., :2].abs().sum()) > 0
+
+
+def test_the_physics_policy_can_maximise_the_log_soft_score():
+    world = tiny_world()
+    _, _, policy, starts = tiny_parts(world)
+    hold = catching.hold_command(world.params)
+    trainer = PolicyTrainer(policy, PhysicsSimulator(world), hold, world.params.episode_steps, scorer="soft_catch",
+                            soft_catch_fn=world.soft_catch_score, soft_catch_log_fn=world.soft_catch_log_score,
+                            objective="final_log_prob", action_reg=0.0)
+    loss, logs = trainer.stage_loss("policy", starts.frames, starts.states, N_OBS)
+    out = trainer.rollout(starts.frames, starts.states, N_OBS)
+    assert torch.allclose(loss, -world.soft_catch_log_score(out["states"]).mean())
+    assert logs["catch_value"] == pytest.approx(world.soft_catch_score(out["states"]).mean().item())
+    with pytest.raises(ValueError, match="soft_catch_log_fn"):
+        PolicyTrainer(policy, PhysicsSimulator(world), hold, 8, scorer="soft_catch", soft_catch_fn=world.soft_catch_score,
+                      objective="mean_log_prob")

@@ -156,8 +156,10 @@ class PolicySettings:
     """Held-out training-distribution episode starts (their own seed) the restarts are compared on."""
     segment_steps: int = 0
     """Recompute each run of this many time steps in the backward pass (0 = store all)."""
-    objective: Literal["mean_prob", "mean_log_prob"] = "mean_prob"
-    """What is maximised: the timestep-averaged predicted catch probability (the paper's) or its log."""
+    objective: Literal["mean_prob", "mean_log_prob", "final_prob", "final_log_prob"] = "mean_prob"
+    """What is maximised: the timestep-averaged predicted catch probability (the paper's), the mean
+    of its log, the predicted probability of a catch by the end, or its log. Under a log objective
+    the soft catch scorer maximises the log soft catch score."""
     action_reg: float = 0.01
     """Weight of the mean squared pre-activation of the commands (keeps sigmoid and tanh out of saturation)."""
     smoothness_reg: float = 0.0
@@ -802,7 +804,8 @@ def _policy_stage(cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, 
         trainer = PolicyTrainer(policy, simulator, hold, T, catch_predictor=predictor, scorer=scorer,
                                 soft_catch_fn=world.soft_catch_score, segment_steps=ps.segment_steps,
                                 action_reg=ps.action_reg, objective=ps.objective,
-                                smoothness_reg=ps.smoothness_reg).to(device)
+                                smoothness_reg=ps.smoothness_reg,
+                                soft_catch_log_fn=world.soft_catch_log_score).to(device)
         rcfg = po_cfg if r == 0 else dataclasses.replace(po_cfg, extra={**po_cfg.extra, "restart": r})
         stage_dir = run_dir / ("policy" if r == 0 else f"policy_restart{r}")
         initial = real_rate(trainer)  # the untrained policy (fit's curve starts after step 1)

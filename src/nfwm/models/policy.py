@@ -38,7 +38,8 @@ no ball is caught before it reaches catching range). The second keeps the squash
 functions out of saturation, where their gradient vanishes: without it the policy
 settled on one posture for every ball in our runs (docs/catching.md). `objective` selects
 variants of the first term (mean log-probability, final-step probability or its log);
-with the "soft_catch" scorer (physics only) it is -mean_b soft_catch_score(states_b).
+with the "soft_catch" scorer (physics only) it is -mean_b soft_catch_score(states_b), or under a
+log objective -mean_b log soft_catch_score(states_b) (`arm.soft_catch_log_score`).
 """
 
 from __future__ import annotations
@@ -229,7 +230,7 @@ class PolicyTrainer(nn.Module):
     def __init__(self, policy: Policy, simulator, hold: Tensor, episode_steps: int,
                  catch_predictor: Optional[CatchPredictor] = None, scorer: str = "catch_predictor",
                  soft_catch_fn=None, segment_steps: int = 0, action_reg: float = 0.01,
-                 objective: str = "mean_prob", smoothness_reg: float = 0.0):
+                 objective: str = "mean_prob", smoothness_reg: float = 0.0, soft_catch_log_fn=None):
         """
         policy: the network trained.
         simulator: a WorldModelSimulator or PhysicsSimulator; its model is frozen here.
@@ -242,6 +243,8 @@ class PolicyTrainer(nn.Module):
         action_reg: weight of the mean squared pre-activation of the policy's commands in the loss.
         objective: "mean_prob" (the paper's: mean over steps of the predicted probability) or
             "mean_log_prob" (mean of its log, whose gradient does not vanish where p is near 0).
+        soft_catch_log_fn: states (B, T, S) -> (B,) log of soft_catch_fn, for the "soft_catch" scorer
+            under a log objective ("mean_log_prob" or "final_log_prob": there the episode's log score).
         smoothness_reg: weight of the mean squared change of the commands between consecutive
             steps the policy drives (keeps its motion as smooth as the babbling the world model
             learned from).
@@ -264,6 +267,9 @@ class PolicyTrainer(nn.Module):
         self.scorer, self.episode_steps, self.segment_steps = scorer, int(episode_steps), int(segment_steps)
         self.soft_catch_fn, self.action_reg, self.objective = soft_catch_fn, float(action_reg), objective
         self.smoothness_reg = float(smoothness_reg)
+        self.soft_catch_log_fn = soft_catch_log_fn
+        if scorer == "soft_catch" and objective.endswith("log_prob") and soft_catch_log_fn is None:
+            raise ValueError(f"objective {objective!r} with the 'soft_catch' scorer needs a soft_catch_log_fn")
         self.register_buffer("hold", hold.detach().clone(), persistent=False)
         # Held in a plain dict, which nn.Module does not register: the frozen parts stay outside
         # parameters(), state_dict() and .to(); their device is set by whoever builds them.
@@ -297,6 +303,8 @@ class PolicyTrainer(nn.Module):
         timestep-averaged predicted catch probability (the soft catch score for "soft_catch")."""
         if self.scorer == "soft_catch":
             score = self.soft_catch_fn(out["states"])  # (B,)
+            if self.objective.endswith("log_prob"):
+                return self.soft_catch_log_fn(out["states"]), score, {}
             return score, score, {}
         logits = self.catch_predictor(out["views"])  # (B, T)
         prob = torch.sigmoid(logits)

@@ -490,6 +490,19 @@ def soft_catch_score(states: Tensor, params: ArmParams) -> Tensor:
     return soft_catch_trace(states, params)[:, -1]
 
 
+def soft_catch_log_score(states: Tensor, params: ArmParams) -> Tensor:
+    """log(soft_catch_score), (B,) <= 0, computed without the exponential: the max over the
+    catching window of -|hand - ball|^2 / (2 sigma^2), 0 once caught. Its gradient pulls the
+    hand towards the ball at the closest approach in proportion to their distance, so it does
+    not vanish for a ball far from the hand; -inf for a trajectory that never reaches the window."""
+    B, T, S = states.shape
+    hand = joints(states.reshape(B * T, S), params)[:, 2].reshape(B, T, 2)
+    d2 = ((hand - states[..., BALL_X:BALL_Y + 1]) ** 2).sum(-1)  # (B, T)
+    window = in_range(states, params) | caught(states)  # (B, T)
+    log_proximity = torch.where(window, -d2 / (2 * params.soft_catch_sigma_m**2), torch.full_like(d2, -math.inf))
+    return log_proximity.max(dim=1).values
+
+
 # ----------------------------------------------------------------------------- action sources
 
 
@@ -618,3 +631,6 @@ class ArmWorld(World):
 
     def soft_catch_trace(self, states: Tensor) -> Tensor:
         return soft_catch_trace(states, self.params)
+
+    def soft_catch_log_score(self, states: Tensor) -> Tensor:
+        return soft_catch_log_score(states, self.params)
