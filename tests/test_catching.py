@@ -589,3 +589,22 @@ def test_the_physics_policy_can_maximise_the_log_soft_score():
     with pytest.raises(ValueError, match="soft_catch_log_fn"):
         PolicyTrainer(policy, PhysicsSimulator(world), hold, 8, scorer="soft_catch", soft_catch_fn=world.soft_catch_score,
                       objective="mean_log_prob")
+
+
+def test_frame_skip_gives_the_head_the_frame_features_and_is_a_checked_setting():
+    world = tiny_world()
+    torch.manual_seed(0)
+    policy = Policy(world.frame_shape, **SMALL, frame_skip=True)
+    assert policy.head.in_features == SMALL["hidden_dim"] + SMALL["feature_dim"] and policy.hparams["frame_skip"]
+    frames = torch.rand(3, *world.frame_shape)
+    state, raw = policy.step_raw(policy.init_state(3), frames)
+    features = policy.encoder(frames)
+    assert torch.allclose(raw, policy.head(torch.cat([state, features], -1)))
+    # Even with a GRU state that ignores the frame, the commands still depend on it.
+    with torch.no_grad():
+        policy.gru.weight_ih.zero_()
+    _, raw = policy.step_raw(policy.init_state(3), frames)
+    assert raw.std(0).sum() > 0
+    assert catching.settings(tiny_config("physics", ["extra.policy.frame_skip=true"])).policy.frame_skip is True
+    with pytest.raises(NfwmError, match="frame_skip must be true or false"):
+        catching.settings(tiny_config("physics", ["extra.policy.frame_skip=1"]))

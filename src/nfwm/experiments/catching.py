@@ -170,6 +170,8 @@ class PolicySettings:
     """Per-frame feature size."""
     hidden_dim: int = 64
     """GRU hidden size."""
+    frame_skip: bool = False
+    """The head also reads the current frame's features (`Policy`): a saturated GRU cannot blind it."""
 
 
 @dataclass
@@ -210,6 +212,10 @@ def _parse(cls, table: dict, where: str):
         elif typing.get_origin(hint) is Literal:
             if value not in typing.get_args(hint):
                 raise NfwmError(f"{full} must be one of {', '.join(map(repr, typing.get_args(hint)))}, got {value!r}")
+            out[key] = value
+        elif hint is bool:
+            if not isinstance(value, bool):
+                raise NfwmError(f"{full} must be true or false, got {value!r}")
             out[key] = value
         elif hint is int:
             if isinstance(value, bool) or not isinstance(value, int):
@@ -775,7 +781,8 @@ def policy_diagnostics(world: World, world_model, predictor, deployed: Rollout, 
 
 
 def policy_kwargs(ps: PolicySettings) -> dict:
-    return dict(channels=list(ps.channels), feature_dim=ps.feature_dim, hidden_dim=ps.hidden_dim)
+    kwargs = dict(channels=list(ps.channels), feature_dim=ps.feature_dim, hidden_dim=ps.hidden_dim)
+    return {**kwargs, "frame_skip": True} if ps.frame_skip else kwargs
 
 
 def _policy_stage(cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, scorer, starts, run_dir: Path,

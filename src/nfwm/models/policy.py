@@ -2,6 +2,7 @@
 
 Policy
     frame (1, H, W) -> FrameEncoder (the catch predictor's conv stack) -> GRU cell -> dense -> 4 commands
+    (with frame_skip the dense layer also reads the frame's features)
     in the arm's order (shoulder C, shoulder R, elbow C, elbow R): sigmoid for C in [0, 1],
     tanh for R in [-1, 1]. The GRU is its memory (a single frame shows no velocities).
 
@@ -63,16 +64,21 @@ class Policy(FrameReader):
     name = "policy"
 
     def __init__(self, frame_shape: tuple[int, int, int], channels: Sequence[int] = (8, 16, 16),
-                 feature_dim: int = 64, hidden_dim: int = 64):
+                 feature_dim: int = 64, hidden_dim: int = 64, frame_skip: bool = False):
         """
         frame_shape: (1, H, W) of the frames it reads.
         channels: output maps of the encoder's stride-2 convolutions.
         feature_dim: size of the per-frame feature vector.
         hidden_dim: GRU hidden size.
+        frame_skip: the head also reads the current frame's features, beside the GRU state: a path
+            from the frame to the commands that a saturated GRU (its state the same for every
+            episode, so the policy blind) cannot block.
         """
         super().__init__(frame_shape, channels, feature_dim, hidden_dim)
+        self.hparams["frame_skip"] = bool(frame_skip)
+        self.frame_skip = bool(frame_skip)
         self.gru = nn.GRUCell(feature_dim, hidden_dim)
-        self.head = nn.Linear(hidden_dim, 4)
+        self.head = nn.Linear(hidden_dim + (feature_dim if frame_skip else 0), 4)
         nn.init.zeros_(self.head.bias)  # start at the middle of the command box: C = 0.5, R = 0
 
     def init_state(self, batch: int, device=None) -> Tensor:
@@ -80,8 +86,10 @@ class Policy(FrameReader):
 
     def step_raw(self, state: Tensor, frame: Tensor) -> tuple[Tensor, Tensor]:
         """state (B, hidden), frame (B, 1, H, W) -> (state, pre-activations (B, 4))."""
-        state = self.gru(self.encoder(frame), state)  # (B, hidden)
-        return state, self.head(state)  # (B, hidden), (B, 4)
+        features = self.encoder(frame)  # (B, feature_dim)
+        state = self.gru(features, state)  # (B, hidden)
+        read = torch.cat([state, features], dim=-1) if self.frame_skip else state  # (B, hidden [+ feature_dim])
+        return state, self.head(read)  # (B, hidden), (B, 4)
 
     @staticmethod
     def squash(raw: Tensor) -> Tensor:
