@@ -608,3 +608,19 @@ def test_frame_skip_gives_the_head_the_frame_features_and_is_a_checked_setting()
     assert catching.settings(tiny_config("physics", ["extra.policy.frame_skip=true"])).policy.frame_skip is True
     with pytest.raises(NfwmError, match="frame_skip must be true or false"):
         catching.settings(tiny_config("physics", ["extra.policy.frame_skip=1"]))
+
+
+def test_a_leaky_encoder_still_passes_a_gradient_when_every_unit_is_pushed_below_zero():
+    world = tiny_world()
+    frames = torch.rand(4, *world.frame_shape)
+    for slope, alive in ((0.0, False), (0.1, True)):
+        torch.manual_seed(0)
+        policy = Policy(world.frame_shape, **SMALL, negative_slope=slope)
+        with torch.no_grad():
+            policy.encoder.convs[0].bias.fill_(-100.0)  # the first layer dead for every frame
+        _, raw = policy.step_raw(policy.init_state(4), frames)
+        raw.sum().backward()
+        assert (float(policy.encoder.convs[0].weight.grad.abs().sum()) > 0) == alive
+    assert isinstance(Policy(world.frame_shape, **SMALL, negative_slope=0.1).encoder.convs[1], torch.nn.LeakyReLU)
+    with pytest.raises(NfwmError, match="negative_slope"):
+        catching.settings(tiny_config("physics", ["extra.policy.negative_slope=1.5"]))

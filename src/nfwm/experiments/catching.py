@@ -172,6 +172,8 @@ class PolicySettings:
     """GRU hidden size."""
     frame_skip: bool = False
     """The head also reads the current frame's features (`Policy`): a saturated GRU cannot blind it."""
+    negative_slope: float = 0.0
+    """Leaky ReLUs of this slope in its frame encoder (0 = ReLU): no layer of it can die."""
 
 
 @dataclass
@@ -271,6 +273,8 @@ def settings(cfg: RunConfig) -> CatchingSettings:
     for key, value in (("catch_predictor.grad_clip", cp.grad_clip), ("policy.grad_clip", po.grad_clip)):
         if value < 0:
             raise NfwmError(f"extra.{key}={value} is out of range: must be >= 0 (0 = off)")
+    if not 0 <= po.negative_slope < 1:
+        raise NfwmError(f"extra.policy.negative_slope={po.negative_slope} is out of range: must be in [0, 1)")
     if po.action_reg < 0 or po.smoothness_reg < 0:
         raise NfwmError(f"extra.policy.action_reg={po.action_reg} and smoothness_reg={po.smoothness_reg} "
                         "must be >= 0")
@@ -782,7 +786,11 @@ def policy_diagnostics(world: World, world_model, predictor, deployed: Rollout, 
 
 def policy_kwargs(ps: PolicySettings) -> dict:
     kwargs = dict(channels=list(ps.channels), feature_dim=ps.feature_dim, hidden_dim=ps.hidden_dim)
-    return {**kwargs, "frame_skip": True} if ps.frame_skip else kwargs
+    if ps.frame_skip:
+        kwargs["frame_skip"] = True
+    if ps.negative_slope > 0:
+        kwargs["negative_slope"] = ps.negative_slope
+    return kwargs
 
 
 def _policy_stage(cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, scorer, starts, run_dir: Path,

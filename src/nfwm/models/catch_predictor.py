@@ -26,9 +26,14 @@ from torch.nn import functional as F
 
 
 class FrameEncoder(nn.Module):
-    """Frames (N, 1, H, W) -> features (N, feature_dim): stride-2 3x3 convs with ReLU, flatten, dense, ReLU."""
+    """Frames (N, 1, H, W) -> features (N, feature_dim): stride-2 3x3 convs with ReLU, flatten, dense, ReLU.
 
-    def __init__(self, frame_shape: tuple[int, int, int], channels: Sequence[int] = (8, 16, 16), feature_dim: int = 64):
+    negative_slope > 0 makes every ReLU a leaky one: a unit pushed below zero for every input by
+    one large update still passes a gradient, so a whole layer cannot die and leave the reader
+    blind to its frames."""
+
+    def __init__(self, frame_shape: tuple[int, int, int], channels: Sequence[int] = (8, 16, 16), feature_dim: int = 64,
+                 negative_slope: float = 0.0):
         super().__init__()
         frame_shape = tuple(int(s) for s in frame_shape)
         if len(frame_shape) != 3 or frame_shape[0] != 1 or min(frame_shape) < 1:
@@ -37,28 +42,34 @@ class FrameEncoder(nn.Module):
             raise ValueError(f"channels must be a non-empty list of integers >= 1, got {channels!r}")
         if not isinstance(feature_dim, int) or feature_dim < 1:
             raise ValueError(f"feature_dim must be an integer >= 1, got {feature_dim!r}")
+        if not 0.0 <= negative_slope < 1.0:
+            raise ValueError(f"negative_slope must be in [0, 1), got {negative_slope!r}")
+        self.negative_slope = float(negative_slope)
         layers, c_in = [], 1
         h, w = frame_shape[1:]
         for c in channels:
-            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.ReLU()]
+            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), self._activation()]
             c_in, h, w = c, (h - 1) // 2 + 1, (w - 1) // 2 + 1
         self.frame_shape = frame_shape
         self.convs = nn.Sequential(*layers)
         self.dense = nn.Linear(c_in * h * w, feature_dim)
 
+    def _activation(self) -> nn.Module:
+        return nn.LeakyReLU(self.negative_slope) if self.negative_slope > 0 else nn.ReLU()
+
     def forward(self, frames: Tensor) -> Tensor:
-        return F.relu(self.dense(self.convs(frames).flatten(1)))  # (N, feature_dim)
+        return F.leaky_relu(self.dense(self.convs(frames).flatten(1)), self.negative_slope)  # (N, feature_dim)
 
 
 class FrameReader(nn.Module):
     """A FrameEncoder and the hparams of a recurrent reader of frames (CatchPredictor, Policy)."""
 
     def __init__(self, frame_shape: tuple[int, int, int], channels: Sequence[int], feature_dim: int,
-                 hidden_dim: int):
+                 hidden_dim: int, negative_slope: float = 0.0):
         super().__init__()
         if not isinstance(hidden_dim, int) or hidden_dim < 1:
             raise ValueError(f"hidden_dim must be an integer >= 1, got {hidden_dim!r}")
-        self.encoder = FrameEncoder(frame_shape, channels, feature_dim)
+        self.encoder = FrameEncoder(frame_shape, channels, feature_dim, negative_slope)
         self.frame_shape = self.encoder.frame_shape
         self.hidden_dim = hidden_dim
         self.hparams = dict(frame_shape=self.frame_shape, channels=list(channels), feature_dim=feature_dim,

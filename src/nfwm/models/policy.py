@@ -64,7 +64,7 @@ class Policy(FrameReader):
     name = "policy"
 
     def __init__(self, frame_shape: tuple[int, int, int], channels: Sequence[int] = (8, 16, 16),
-                 feature_dim: int = 64, hidden_dim: int = 64, frame_skip: bool = False):
+                 feature_dim: int = 64, hidden_dim: int = 64, frame_skip: bool = False, negative_slope: float = 0.0):
         """
         frame_shape: (1, H, W) of the frames it reads.
         channels: output maps of the encoder's stride-2 convolutions.
@@ -73,9 +73,12 @@ class Policy(FrameReader):
         frame_skip: the head also reads the current frame's features, beside the GRU state: a path
             from the frame to the commands that a saturated GRU (its state the same for every
             episode, so the policy blind) cannot block.
+        negative_slope: leaky ReLUs in the frame encoder (`FrameEncoder`) when > 0.
         """
-        super().__init__(frame_shape, channels, feature_dim, hidden_dim)
+        super().__init__(frame_shape, channels, feature_dim, hidden_dim, negative_slope)
         self.hparams["frame_skip"] = bool(frame_skip)
+        if negative_slope > 0:
+            self.hparams["negative_slope"] = float(negative_slope)
         self.frame_skip = bool(frame_skip)
         self.gru = nn.GRUCell(feature_dim, hidden_dim)
         self.head = nn.Linear(hidden_dim + (feature_dim if frame_skip else 0), 4)
