@@ -624,3 +624,10 @@ def test_a_leaky_encoder_still_passes_a_gradient_when_every_unit_is_pushed_below
     assert isinstance(Policy(world.frame_shape, **SMALL, negative_slope=0.1).encoder.convs[1], torch.nn.LeakyReLU)
     with pytest.raises(NfwmError, match="negative_slope"):
         catching.settings(tiny_config("physics", ["extra.policy.negative_slope=1.5"]))
+
+
+def test_physics_predictor_is_the_papers_physics_baseline_scored_by_a_predictor_on_real_frames(tmp_path, cache):
+    out = catching.run(tiny_config("physics_predictor"), tmp_path / "run", progress=False)
+    assert out["policy"]["scorer"] == "catch_predictor" and out["world_model"] is None
+    assert out["catch_predictor"]["reads"] == "real frames"
+    assert out["diagnostics"]["ball_probe"] is not None and out["diagnostics"]["world_model_error"] is None

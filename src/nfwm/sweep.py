@@ -193,7 +193,7 @@ def _allowed_names(key: str) -> tuple[str, ...]:
     from .worlds import WORLD_NAMES
 
     return {"experiments": tuple(EXPERIMENTS), "prediction_worlds": WORLD_NAMES,
-            "prediction_models": tuple(MODELS), "catching_models": (*MODELS, "physics")}[key]
+            "prediction_models": tuple(MODELS), "catching_models": (*MODELS, "physics", "physics_predictor")}[key]
 
 
 def grid(preset: dict, seeds: int | None = None, experiments=None, name: str = "preset") -> list[RunSpec]:

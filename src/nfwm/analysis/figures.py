@@ -35,7 +35,7 @@ from ..io import NfwmError, atomic_write, read_jsonl
 from .macros import MOTOR_CHANNELS
 from .report import LABELS, finished_runs, lookup, read_json
 
-COLOURS = {"neural_field": "#2ca02c", "vae_lstm": "#ff7f0e", "conv_lstm": "#1f77b4", "physics": "0.35"}
+COLOURS = {"neural_field": "#2ca02c", "vae_lstm": "#ff7f0e", "conv_lstm": "#1f77b4", "physics": "0.35", "physics_predictor": "0.6"}
 TRUTH = "0.55"
 PAPER_MODELS = ("neural_field", "vae_lstm")
 SIGNED = LinearSegmentedColormap.from_list("nfwm_signed", [(0.0, 160 / 255, 80 / 255), (1, 1, 1), (1.0, 140 / 255, 0.0)])

@@ -41,7 +41,8 @@ EXPECTED = {
     ("prediction", "puck"): ("neural_field", "vae_lstm"),
     ("catching", "arm"): ("neural_field", "vae_lstm", "physics"),
 }
-LABELS = {"neural_field": "neural field", "vae_lstm": "VAE-LSTM", "conv_lstm": "ConvLSTM", "physics": "physics baseline"}
+LABELS = {"neural_field": "neural field", "vae_lstm": "VAE-LSTM", "conv_lstm": "ConvLSTM", "physics": "physics baseline",
+          "physics_predictor": "physics, predictor-scored"}
 BOOT_SEED = 0
 """Seed of every bootstrap in the report: the same runs always give the same intervals."""
 N_BOOT = 10_000
@@ -311,14 +312,14 @@ def analyse(runs_dir: str | Path, n_boot: int = N_BOOT, seeds: Optional[list[int
         rates[model] = list(v.values())
         catch[model] = {"catch_rate": stats.summary(rates[model])}
         beyond["catching"]["models"][model] = describe(rates[model], n_boot)
-        if model != "physics":  # the arm world model's held-out blind MSE beside its trivial references
+        if not model.startswith("physics"):  # the arm world model's held-out blind MSE beside its trivial references
             ms = metrics_by.get(("catching", "arm", model), {})
             beyond["catching"]["world_models"][model] = {
                 **describe(list(per_seed(ms, "world_model.test_blind_mse").values()), n_boot),
                 "references": {k: stats.summary(list(per_seed(ms, f"world_model.references.{k}").values()))["median"]
                                for k in ("empty_frame", "last_observed")}}
     for model in rates:
-        if model != "physics":
+        if not model.startswith("physics"):
             catch[model]["transfer_efficiency"] = stats.transfer_efficiency(rates[model], rates["physics"])
             ci = (stats.bootstrap_ci([rates[model], rates["physics"]], stats.transfer_efficiency, n_boot=n_boot,
                                      seed=BOOT_SEED) if rates[model] and rates["physics"] else {"low": float("nan"), "high": float("nan")})

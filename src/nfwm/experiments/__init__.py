@@ -41,7 +41,7 @@ def check_buildable(cfg) -> None:
     if cfg.experiment not in EXPERIMENTS:
         raise NfwmError(f"unknown experiment {cfg.experiment!r}: choose one of {', '.join(EXPERIMENTS)}")
     world = make_world(cfg.world, **cfg.data.world)  # ParamError names the parameter
-    allowed = set(MODELS) | ({"physics"} if cfg.experiment == "catching" else set())
+    allowed = set(MODELS) | ({"physics", "physics_predictor"} if cfg.experiment == "catching" else set())
     if cfg.model.name not in allowed:
         raise NfwmError(f"unknown model {cfg.model.name!r} for {cfg.experiment}: choose one of {', '.join(sorted(allowed))}")
     if cfg.model.name in MODELS:

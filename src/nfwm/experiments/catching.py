@@ -69,6 +69,9 @@ from ..worlds import Rollout, World, make_world
 from ..worlds import arm
 
 PHYSICS = "physics"
+# The paper's own physics baseline: the true simulator, scored by a catch predictor on real frames.
+PHYSICS_PREDICTOR = "physics_predictor"
+PHYSICS_MODELS = (PHYSICS, PHYSICS_PREDICTOR)
 WORLD_MODELS = ("neural_field", "vae_lstm", "conv_lstm")
 EVAL_BATCH = 64
 # The catch predictor's held-out episodes: a fixed seed beside nfwm.data's held-out ones, which
@@ -292,8 +295,8 @@ def settings(cfg: RunConfig) -> CatchingSettings:
 def check_config(cfg: RunConfig) -> CatchingSettings:
     if cfg.world != "arm":
         raise NfwmError(f"the catching experiment runs on the arm world, got world={cfg.world!r}")
-    if cfg.model.name not in WORLD_MODELS + (PHYSICS,):
-        choices = ", ".join(WORLD_MODELS + (PHYSICS,))
+    if cfg.model.name not in WORLD_MODELS + PHYSICS_MODELS:
+        choices = ", ".join(WORLD_MODELS + PHYSICS_MODELS)
         raise NfwmError(f"catching model {cfg.model.name!r} is unknown: choose one of {choices}")
     return settings(cfg)
 
@@ -609,7 +612,7 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     if T <= n_obs:
         raise NfwmError(f"the arm's episode_steps={T} must be > data.n_observed={n_obs}")
     device = resolve_device(cfg.train.device)
-    physics = cfg.model.name == PHYSICS
+    physics = cfg.model.name in PHYSICS_MODELS
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     config_text = to_toml(cfg)
@@ -651,7 +654,7 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
 
     # ---- stage 2: the catch predictor on the frozen world model's reconstructions ---------
     # (the physics baseline scored by the soft catch score needs none)
-    scorer = s.physics_scorer if physics else "catch_predictor"
+    scorer = "catch_predictor" if cfg.model.name != PHYSICS else s.physics_scorer
     cs = s.catch_predictor
     cp_kwargs = dict(channels=list(cs.channels), feature_dim=cs.feature_dim, hidden_dim=cs.hidden_dim)
     cp_cfg = stage_config(cfg, "catch_predictor", cp_kwargs, steps=cs.steps, batch_size=cs.batch_size, lr=cs.lr,
