@@ -457,6 +457,9 @@ def test_a_smaller_target_sigma_scores_near_misses_lower():
     assert torch.equal(wide, catching.catch_targets(world, r, "soft_catch", 0.3))
     assert (sharp <= wide + 1e-6).all() and (sharp < wide - 1e-3).any()
     assert torch.equal(sharp[r.caught], wide[r.caught])  # a catch is 1 whatever sigma
+    blend = catching.catch_targets(world, r, "soft_catch", 0.3, catch_weight=0.5)
+    assert torch.allclose(blend, 0.5 * wide + 0.5 * r.caught.float())
+    assert (blend[~r.caught] <= 0.5).all() and (blend[r.caught] == 1).all()
 
 
 class _TimeOnly(torch.nn.Module):

@@ -107,6 +107,9 @@ class CatchPredictorSettings:
     target_sigma_m: float = 0.0
     """The soft target's length scale sigma, metres (0 = the world's `soft_catch_sigma_m`).
     Near the catch radius a near miss scores well under a catch."""
+    target_catch_weight: float = 0.0
+    """The soft target blended with the catch itself: (1 - w) soft trace + w caught-by-t, so a near
+    miss scores at most 1 - w while a catch scores 1 (the soft part keeps the gradient's reach)."""
     counterfactual_balls: int = 0
     """Ball-counterfactual replays per exploratory episode: its arm start and its command
     sequence re-simulated with a re-drawn ball, labelled by the simulator. The commands then
@@ -270,6 +273,9 @@ def settings(cfg: RunConfig) -> CatchingSettings:
     if not 0 <= cp.ball_removed_fraction <= 4:
         raise NfwmError(f"extra.catch_predictor.ball_removed_fraction={cp.ball_removed_fraction} is out of range: "
                         "must be in [0, 4]")
+    if not 0 <= cp.target_catch_weight <= 1:
+        raise NfwmError(f"extra.catch_predictor.target_catch_weight={cp.target_catch_weight} is out of range: "
+                        "must be in [0, 1]")
     if cp.target_sigma_m < 0:
         raise NfwmError(f"extra.catch_predictor.target_sigma_m={cp.target_sigma_m} is out of range: must be >= 0 "
                         "(0 = the world's soft_catch_sigma_m)")
@@ -554,13 +560,16 @@ def run_stage(model, scfg: RunConfig, stage_dir: Path, make_data, device, eval_f
 
 # ------------------------------------------------------------------------------------ helpers
 
-def catch_targets(world: World, rollout: Rollout, target: str, sigma_m: float = 0.0) -> Tensor:
+def catch_targets(world: World, rollout: Rollout, target: str, sigma_m: float = 0.0,
+                  catch_weight: float = 0.0) -> Tensor:
     """(N, T) the catch predictor's per-step targets of real episodes: caught-by-t, or the soft
-    trace with length scale sigma_m (0 = the world's soft_catch_sigma_m)."""
+    trace with length scale sigma_m (0 = the world's soft_catch_sigma_m) blended with
+    caught-by-t at weight catch_weight."""
+    caught = rollout.caught.float()
     if target == "soft_catch":
         params = dataclasses.replace(world.params, soft_catch_sigma_m=sigma_m) if sigma_m > 0 else world.params
-        return arm.soft_catch_trace(rollout.states, params)
-    return rollout.caught.float()
+        return (1 - catch_weight) * arm.soft_catch_trace(rollout.states, params) + catch_weight * caught
+    return caught
 
 
 def auc(scores: Tensor, positive: Tensor) -> float:
@@ -847,7 +856,7 @@ def _catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, de
     predictor = CatchPredictor(world.frame_shape, **cp_cfg.model.kwargs).to(device)
     (test, test_views), t_test = _timed(lambda: _labelled(world, cs.n_test_episodes, CATCH_TEST_SEED, n_obs, cs,
                                                           world_model, device))
-    test_caught, test_targets = test.caught.float(), catch_targets(world, test, cs.target, cs.target_sigma_m)
+    test_caught, test_targets = test.caught.float(), catch_targets(world, test, cs.target, cs.target_sigma_m, cs.target_catch_weight)
 
     def train_data() -> LabelledViews:
         rollout = predictor_episodes(world, cs.n_episodes, derive_seed(cfg.seed, "catch_episodes"), n_obs, cs)
@@ -858,7 +867,8 @@ def _catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, de
             "counterfactual_balls": cs.counterfactual_balls, "ball_removed_fraction": cs.ball_removed_fraction,
             "catch_fraction": catch_rate(rollout), "caught_fraction_of_steps": float(rollout.caught.float().mean()),
             "target": cs.target, "target_sigma_m": cs.target_sigma_m or world.params.soft_catch_sigma_m})
-        return LabelledViews(frames=views, labels=catch_targets(world, rollout, cs.target, cs.target_sigma_m))
+        return LabelledViews(frames=views, labels=catch_targets(world, rollout, cs.target, cs.target_sigma_m,
+                                                                        cs.target_catch_weight))
 
     log, t_train = _timed(lambda: run_stage(predictor, cp_cfg, cp_dir, train_data, device,
                                             lambda m: catch_accuracy(m, test_views, test_caught, test_targets, device),
