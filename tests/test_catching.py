@@ -634,3 +634,26 @@ def test_physics_predictor_is_the_papers_physics_baseline_scored_by_a_predictor_
     assert out["policy"]["scorer"] == "catch_predictor" and out["world_model"] is None
     assert out["catch_predictor"]["reads"] == "real frames"
     assert out["diagnostics"]["ball_probe"] is not None and out["diagnostics"]["world_model_error"] is None
+
+
+def test_a_catch_predictor_under_min_auc_is_trained_again_and_the_best_kept(tmp_path, cache, monkeypatch):
+    # The held-out AUC of each trained predictor, in training order (the tiny episodes hold too
+    # few catches for a real one): 0.5 and 0.6 are under min_auc, 0.9 is not.
+    scripted = iter([0.5, 0.5, 0.6, 0.6, 0.9, 0.9])
+    real = catching.catch_accuracy
+
+    def fake(*args, **kwargs):
+        out = real(*args, **kwargs)
+        return {**out, "final_auc": next(scripted, 0.9)}
+
+    monkeypatch.setattr(catching, "catch_accuracy", fake)
+    cfg = tiny_config("physics_predictor", ["extra.catch_predictor.retries=3", "extra.catch_predictor.min_auc=0.75",
+                                            "extra.catch_predictor.steps=1"])
+    out = catching.run(cfg, tmp_path / "run", progress=False)
+    cp = out["catch_predictor"]
+    assert [a["dir"] for a in cp["attempts"]] == ["catch_predictor", "catch_predictor_retry1", "catch_predictor_retry2"]
+    assert cp["chosen_attempt"] == 2 and cp["test"]["final_auc"] == 0.9
+    assert not (tmp_path / "run" / "catch_predictor_retry3").exists()
+    weights = [checkpoint.read(tmp_path / "run" / a["dir"] / "checkpoint.pt")["model_state"]["head.weight"]
+               for a in cp["attempts"]]
+    assert not torch.equal(weights[0], weights[1])  # another initialisation each time

@@ -117,6 +117,10 @@ class CatchPredictorSettings:
     ball_removed_fraction: float = 0.0
     """Ball-removed replays, as a fraction of n_episodes: an episode's arm start and commands
     re-simulated with the ball out of the scene (label 0 at every step)."""
+    retries: int = 0
+    """Trainings from another initialisation while the held-out AUC stays under min_auc."""
+    min_auc: float = 0.75
+    """The held-out last-step AUC under which a predictor is trained again (`retries`)."""
     channels: tuple = (8, 16, 16)
     """Output maps of its stride-2 convolutions."""
     feature_dim: int = 64
@@ -273,6 +277,8 @@ def settings(cfg: RunConfig) -> CatchingSettings:
     if not 0 <= cp.ball_removed_fraction <= 4:
         raise NfwmError(f"extra.catch_predictor.ball_removed_fraction={cp.ball_removed_fraction} is out of range: "
                         "must be in [0, 4]")
+    if cp.retries < 0 or not 0 <= cp.min_auc <= 1:
+        raise NfwmError(f"extra.catch_predictor.retries={cp.retries} must be >= 0 and min_auc={cp.min_auc} in [0, 1]")
     if not 0 <= cp.target_catch_weight <= 1:
         raise NfwmError(f"extra.catch_predictor.target_catch_weight={cp.target_catch_weight} is out of range: "
                         "must be in [0, 1]")
@@ -850,36 +856,62 @@ def _policy_stage(cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, 
 
 
 def _catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, device, progress):
-    """Stage 2: train (or load) the catch predictor; returns it frozen, its metrics and two wall times."""
+    """Stage 2: train (or load) the catch predictor; returns it frozen, its metrics and two wall times.
+
+    A predictor whose held-out AUC stays under `min_auc` (one that plateaued at the base rate
+    predicts the same for every episode) is trained again from another initialisation, up to
+    `retries` times, in catch_predictor_retry1/, ...; the one with the best held-out AUC is kept.
+    Only the held-out exploratory episodes decide: data recorded before any policy learns."""
     n_obs, physics = cfg.data.n_observed, world_model is None
-    torch.manual_seed(derive_seed(cfg.seed, "catch_predictor", "init"))
-    predictor = CatchPredictor(world.frame_shape, **cp_cfg.model.kwargs).to(device)
     (test, test_views), t_test = _timed(lambda: _labelled(world, cs.n_test_episodes, CATCH_TEST_SEED, n_obs, cs,
                                                           world_model, device))
-    test_caught, test_targets = test.caught.float(), catch_targets(world, test, cs.target, cs.target_sigma_m, cs.target_catch_weight)
+    test_caught = test.caught.float()
+    test_targets = catch_targets(world, test, cs.target, cs.target_sigma_m, cs.target_catch_weight)
+    built: dict = {}
 
     def train_data() -> LabelledViews:
-        rollout = predictor_episodes(world, cs.n_episodes, derive_seed(cfg.seed, "catch_episodes"), n_obs, cs)
-        views = views_of(world_model, rollout, n_obs, device)
-        # Kept beside the checkpoint: a resumed run reports it without rebuilding the data.
-        atomic_write_json(cp_dir / "data.json", {
-            "n_episodes": len(rollout.frames), "n_exploratory": cs.n_episodes,
-            "counterfactual_balls": cs.counterfactual_balls, "ball_removed_fraction": cs.ball_removed_fraction,
-            "catch_fraction": catch_rate(rollout), "caught_fraction_of_steps": float(rollout.caught.float().mean()),
-            "target": cs.target, "target_sigma_m": cs.target_sigma_m or world.params.soft_catch_sigma_m})
-        return LabelledViews(frames=views, labels=catch_targets(world, rollout, cs.target, cs.target_sigma_m,
-                                                                        cs.target_catch_weight))
+        if "data" not in built:  # built once, for every attempt that trains
+            rollout = predictor_episodes(world, cs.n_episodes, derive_seed(cfg.seed, "catch_episodes"), n_obs, cs)
+            views = views_of(world_model, rollout, n_obs, device)
+            # Kept beside the checkpoint: a resumed run reports it without rebuilding the data.
+            atomic_write_json(cp_dir / "data.json", {
+                "n_episodes": len(rollout.frames), "n_exploratory": cs.n_episodes,
+                "counterfactual_balls": cs.counterfactual_balls, "ball_removed_fraction": cs.ball_removed_fraction,
+                "catch_fraction": catch_rate(rollout), "caught_fraction_of_steps": float(rollout.caught.float().mean()),
+                "target": cs.target, "target_sigma_m": cs.target_sigma_m or world.params.soft_catch_sigma_m,
+                "target_catch_weight": cs.target_catch_weight})
+            built["data"] = LabelledViews(frames=views, labels=catch_targets(
+                world, rollout, cs.target, cs.target_sigma_m, cs.target_catch_weight))
+        return built["data"]
 
-    log, t_train = _timed(lambda: run_stage(predictor, cp_cfg, cp_dir, train_data, device,
-                                            lambda m: catch_accuracy(m, test_views, test_caught, test_targets, device),
-                                            progress))
-    predictor.eval().requires_grad_(False)
-    out = {"n_params": count_parameters(predictor), "final_loss": _final_loss(log),
-           "test": catch_accuracy(predictor, test_views, test_caught, test_targets, device), "target": cs.target,
+    def held_out(m) -> dict:
+        return catch_accuracy(m, test_views, test_caught, test_targets, device)
+
+    t0, attempts, best = time.perf_counter(), [], None
+    for attempt in range(cs.retries + 1):
+        tags = ("catch_predictor", "init") if attempt == 0 else ("catch_predictor", "init", f"retry{attempt}")
+        torch.manual_seed(derive_seed(cfg.seed, *tags))
+        predictor = CatchPredictor(world.frame_shape, **cp_cfg.model.kwargs).to(device)
+        acfg = cp_cfg if attempt == 0 else dataclasses.replace(cp_cfg, extra={**cp_cfg.extra, "retry": attempt})
+        adir = cp_dir if attempt == 0 else cp_dir.parent / f"catch_predictor_retry{attempt}"
+        log = run_stage(predictor, acfg, adir, train_data, device, held_out, progress)
+        predictor.eval().requires_grad_(False)
+        test_metrics = held_out(predictor)
+        # An AUC is undefined when the held-out episodes hold one class only: nothing to judge by.
+        judged = math.isfinite(test_metrics["final_auc"])
+        auc_value = test_metrics["final_auc"] if judged else -math.inf
+        attempts.append({"dir": adir.name, "final_auc": test_metrics["final_auc"], "bce": test_metrics["bce"]})
+        if best is None or auc_value > best[0]:
+            best = (auc_value, attempt, predictor, log, test_metrics)
+        if not judged or auc_value >= cs.min_auc:
+            break
+    _, chosen, predictor, log, test_metrics = best
+    out = {"n_params": count_parameters(predictor), "final_loss": _final_loss(log), "test": test_metrics,
+           "target": cs.target, "attempts": attempts, "chosen_attempt": chosen,
            "test_ball_probe": ball_probe(predictor, world, world_model, test, n_obs, device),
            "test_catch_fraction": catch_rate(test), "train_data": _read_json(cp_dir / "data.json"),
            "reads": "real frames" if physics else "world-model reconstructions", "train": log}
-    return predictor, out, t_test, t_train
+    return predictor, out, t_test, time.perf_counter() - t0
 
 
 def _labelled(world, n, seed, n_obs, cs, world_model, device):
