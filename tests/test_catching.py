@@ -648,7 +648,7 @@ def test_a_catch_predictor_under_min_auc_is_trained_again_and_the_best_kept(tmp_
 
     monkeypatch.setattr(catching, "catch_accuracy", fake)
     cfg = tiny_config("physics_predictor", ["extra.catch_predictor.retries=3", "extra.catch_predictor.min_auc=0.75",
-                                            "extra.catch_predictor.steps=1"])
+                                            "extra.catch_predictor.max_probe_ratio=1e9", "extra.catch_predictor.steps=1"])
     out = catching.run(cfg, tmp_path / "run", progress=False)
     cp = out["catch_predictor"]
     assert [a["dir"] for a in cp["attempts"]] == ["catch_predictor", "catch_predictor_retry1", "catch_predictor_retry2"]
@@ -657,3 +657,20 @@ def test_a_catch_predictor_under_min_auc_is_trained_again_and_the_best_kept(tmp_
     weights = [checkpoint.read(tmp_path / "run" / a["dir"] / "checkpoint.pt")["model_state"]["head.weight"]
                for a in cp["attempts"]]
     assert not torch.equal(weights[0], weights[1])  # another initialisation each time
+
+
+def test_a_catch_predictor_that_scores_the_motion_not_the_ball_is_trained_again(tmp_path, cache, monkeypatch):
+    # The held-out ball probe of each trained predictor, in order: the first scores the motion
+    # with the ball removed as highly as with it (ratio 1), the second does not.
+    ratios = iter([1.0, 0.01])
+    real = catching.ball_probe
+
+    def fake(*args, **kwargs):
+        return {**real(*args, **kwargs), "final_prob_ratio": next(ratios, 0.01)}
+
+    monkeypatch.setattr(catching, "ball_probe", fake)
+    cfg = tiny_config("physics_predictor", ["extra.catch_predictor.retries=2", "extra.catch_predictor.min_auc=0",
+                                            "extra.catch_predictor.max_probe_ratio=0.1",
+                                            "extra.catch_predictor.steps=1"])
+    cp = catching.run(cfg, tmp_path / "run", progress=False)["catch_predictor"]
+    assert [a["probe_ratio"] for a in cp["attempts"]] == [1.0, 0.01] and cp["chosen_attempt"] == 1

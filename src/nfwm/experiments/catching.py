@@ -118,9 +118,12 @@ class CatchPredictorSettings:
     """Ball-removed replays, as a fraction of n_episodes: an episode's arm start and commands
     re-simulated with the ball out of the scene (label 0 at every step)."""
     retries: int = 0
-    """Trainings from another initialisation while the held-out AUC stays under min_auc."""
+    """Trainings from another initialisation while the predictor is unfit on its held-out episodes."""
     min_auc: float = 0.75
-    """The held-out last-step AUC under which a predictor is trained again (`retries`)."""
+    """Unfit: a held-out last-step AUC under this."""
+    max_probe_ratio: float = 1.0
+    """Unfit: a held-out ball probe (P(caught) with the ball removed / with it) over this, i.e. it
+    scores the motion rather than the catch."""
     channels: tuple = (8, 16, 16)
     """Output maps of its stride-2 convolutions."""
     feature_dim: int = 64
@@ -277,8 +280,9 @@ def settings(cfg: RunConfig) -> CatchingSettings:
     if not 0 <= cp.ball_removed_fraction <= 4:
         raise NfwmError(f"extra.catch_predictor.ball_removed_fraction={cp.ball_removed_fraction} is out of range: "
                         "must be in [0, 4]")
-    if cp.retries < 0 or not 0 <= cp.min_auc <= 1:
-        raise NfwmError(f"extra.catch_predictor.retries={cp.retries} must be >= 0 and min_auc={cp.min_auc} in [0, 1]")
+    if cp.retries < 0 or not 0 <= cp.min_auc <= 1 or cp.max_probe_ratio < 0:
+        raise NfwmError(f"extra.catch_predictor.retries={cp.retries} must be >= 0, min_auc={cp.min_auc} in [0, 1] "
+                       f"and max_probe_ratio={cp.max_probe_ratio} >= 0")
     if not 0 <= cp.target_catch_weight <= 1:
         raise NfwmError(f"extra.catch_predictor.target_catch_weight={cp.target_catch_weight} is out of range: "
                         "must be in [0, 1]")
@@ -858,10 +862,12 @@ def _policy_stage(cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, 
 def _catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, device, progress):
     """Stage 2: train (or load) the catch predictor; returns it frozen, its metrics and two wall times.
 
-    A predictor whose held-out AUC stays under `min_auc` (one that plateaued at the base rate
-    predicts the same for every episode) is trained again from another initialisation, up to
-    `retries` times, in catch_predictor_retry1/, ...; the one with the best held-out AUC is kept.
-    Only the held-out exploratory episodes decide: data recorded before any policy learns."""
+    A predictor unfit on its held-out exploratory episodes (an AUC under `min_auc`: it plateaued
+    at the base rate; or a ball probe over `max_probe_ratio`: it scores the motion, not the catch)
+    is trained again from another initialisation, up to `retries` times, in
+    catch_predictor_retry1/, ...; the first fit one is kept, else the one with the best AUC among
+    those that pass the probe (else among all). Only the held-out exploratory episodes decide: data
+    recorded before any policy learns."""
     n_obs, physics = cfg.data.n_observed, world_model is None
     (test, test_views), t_test = _timed(lambda: _labelled(world, cs.n_test_episodes, CATCH_TEST_SEED, n_obs, cs,
                                                           world_model, device))
@@ -897,18 +903,20 @@ def _catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, de
         log = run_stage(predictor, acfg, adir, train_data, device, held_out, progress)
         predictor.eval().requires_grad_(False)
         test_metrics = held_out(predictor)
+        probe = ball_probe(predictor, world, world_model, test, n_obs, device)
         # An AUC is undefined when the held-out episodes hold one class only: nothing to judge by.
         judged = math.isfinite(test_metrics["final_auc"])
         auc_value = test_metrics["final_auc"] if judged else -math.inf
-        attempts.append({"dir": adir.name, "final_auc": test_metrics["final_auc"], "bce": test_metrics["bce"]})
-        if best is None or auc_value > best[0]:
-            best = (auc_value, attempt, predictor, log, test_metrics)
-        if not judged or auc_value >= cs.min_auc:
+        looks = probe["final_prob_ratio"] <= cs.max_probe_ratio
+        attempts.append({"dir": adir.name, "final_auc": test_metrics["final_auc"], "bce": test_metrics["bce"],
+                         "probe_ratio": probe["final_prob_ratio"]})
+        if best is None or (looks, auc_value) > best[0]:
+            best = ((looks, auc_value), attempt, predictor, log, test_metrics, probe)
+        if looks and (not judged or auc_value >= cs.min_auc):
             break
-    _, chosen, predictor, log, test_metrics = best
+    _, chosen, predictor, log, test_metrics, probe = best
     out = {"n_params": count_parameters(predictor), "final_loss": _final_loss(log), "test": test_metrics,
-           "target": cs.target, "attempts": attempts, "chosen_attempt": chosen,
-           "test_ball_probe": ball_probe(predictor, world, world_model, test, n_obs, device),
+           "target": cs.target, "attempts": attempts, "chosen_attempt": chosen, "test_ball_probe": probe,
            "test_catch_fraction": catch_rate(test), "train_data": _read_json(cp_dir / "data.json"),
            "reads": "real frames" if physics else "world-model reconstructions", "train": log}
     return predictor, out, t_test, time.perf_counter() - t0
