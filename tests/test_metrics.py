@@ -160,7 +160,7 @@ def test_trivial_references_on_hand_made_frames():
 
 
 def test_empty_frame_reference_of_a_unit_gaussian_ball_is_about_0003():
-    # DESIGN.md: a unit-height ball of sigma 1 px on 32 x 32 scores pi sigma^2 / (H W)
+    # A unit-height Gaussian ball of sigma 1 px on 32 x 32 scores pi sigma^2 / (H W) against an empty frame
     frames = blob_sequence([10.0, 11.0, 12.0, 13.0], [15.0] * 4, size=32)[None, :, None]
     ref = metrics.trivial_references(frames, n_observed=2)
     assert ref["empty_frame"] == pytest.approx(math.pi / 1024, rel=1e-3)

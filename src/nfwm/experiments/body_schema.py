@@ -4,7 +4,7 @@ Reads the catching runs' neural-field world models, `runs/catching/arm/neural_fi
 their `rollouts.npz` holds held-out motor-babbling sequences with the true frames, the
 field's predictions `preds`, its motor-gated channels `motor_channels` and the simulator's
 arm and ball masks. Per seed and per motor channel i (shoulder C, shoulder R, elbow C,
-elbow R), as DESIGN.md defines it (`metrics.selectivity`):
+elbow R), the paper's index with masks from the simulator (`metrics.selectivity`):
 
     selectivity_i = (mean |motor_i| over arm / over ball) / (mean |recon| over arm / over ball)
 

@@ -8,7 +8,7 @@ State h in R^{C x H x W}, h_0 = 0, one retinotopic activity map per channel:
 
 K is a learned C x C, 7 x 7 lateral convolution with zero padding (nothing wraps
 around the border), W_in a convolution from the one input channel (7 x 7 by
-default: DESIGN.md measured it much better than 1 x 1), I_t the frame, given
+default: it learned far better than a 1 x 1 W_in in early trials), I_t the frame, given
 only while the field observes (t < n_observed) and zero once it runs blind.
 Because every step is one 7 x 7 convolution, activity moves at most
 kernel_size // 2 = 3 pixels per step: the locality constraint of the paper.
