@@ -442,11 +442,7 @@ def predictor_episodes(world: World, n: int, seed: int, n_observed: int, s: Catc
 
 def episode_starts(world: World, n: int, seed: int, n_observed: int) -> "EpisodeStarts":
     """The first n_observed + 1 real frames and states of n episodes under the hold command."""
-    gen = torch.Generator().manual_seed(int(seed))
-    state = world.initial_state(n, gen)
-    hold = hold_command(world.params).expand(n, n_observed + 1, -1).contiguous()
-    r = world.simulate(n, n_observed + 1, gen, actions=hold, state=state)
-    return EpisodeStarts(frames=r.frames, states=r.states)
+    return starts_of(world, world.initial_state(n, torch.Generator().manual_seed(int(seed))), n_observed)
 
 
 def evaluation_starts(world: World, n: int, seed: int = datasets.EVAL_EPISODES_SEED) -> Tensor:
@@ -653,19 +649,17 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
         probe = test[: min(64, cfg.data.n_test)]
 
         def wm_eval(m) -> dict:
-            p = views_of(m, probe, n_obs, device)[:, 1:]
-            return {"test_blind_mse": float(((p[:, n_obs - 1:] - probe.frames[:, n_obs:]) ** 2).mean())}
+            return {"test_blind_mse": blind_mse(m, probe, n_obs, device)}
 
         wm_log, wall["world_model"] = _timed(lambda: run_stage(
             world_model, wm_cfg, run_dir / "world_model",
             lambda: datasets.dataset("arm", cfg.data.n_train, cfg.data.seq_len, cfg.seed, cfg.data.world)[1],
             device, wm_eval, progress))
         world_model.eval().requires_grad_(False)
-        blind = views_of(world_model, test, n_obs, device)[:, n_obs:]  # (N, T - n_obs, 1, H, W)
         wm_out = {
             "n_params": count_parameters(world_model),
             "final_loss": _final_loss(wm_log),
-            "test_blind_mse": float(((blind - test.frames[:, n_obs:]) ** 2).mean()),
+            "test_blind_mse": blind_mse(world_model, test, n_obs, device),
             "references": metrics.trivial_references(test.frames, n_obs),
             "n_test": len(test.frames), "seq_len": cfg.data.seq_len, "train": wm_log,
         }
@@ -708,7 +702,8 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
               "final_catch_value": curve["catch_value"][-1] if curve["catch_value"] else None,
               "curve": curve, "train": po_log, "chosen_restart": trainer.restart,
               "restarts": [{k: v for k, v in r.items() if k != "train"} for r in restarts]}
-    diagnostics = policy_diagnostics(world, world_model, predictor, deployed, test, n_obs, device)
+    diagnostics = policy_diagnostics(world, world_model, predictor, deployed, test, n_obs, device,
+                                     None if wm_out is None else wm_out["test_blind_mse"])
     diagnostics["imagined_vs_real"] = {
         "step": curve["eval_step"], "imagined_catch_prob": curve["imagined_catch_prob"],
         "real_catch_rate": curve["real_catch_rate"],
@@ -740,6 +735,12 @@ def starts_of(world: World, starts: Tensor, n_observed: int) -> "EpisodeStarts":
     hold = hold_command(world.params).to(starts).expand(len(starts), n_observed + 1, -1).contiguous()
     r = world.simulate(len(starts), n_observed + 1, torch.Generator(), actions=hold, state=starts)
     return EpisodeStarts(frames=r.frames, states=r.states)
+
+
+def blind_mse(world_model, rollout: Rollout, n_observed: int, device) -> float:
+    """The frozen world model's MSE over the blind steps while it replays the rollout."""
+    blind = views_of(world_model, rollout, n_observed, device)[:, n_observed:]  # (N, T - n_obs, 1, H, W)
+    return float(((blind - rollout.frames[:, n_observed:]) ** 2).mean())
 
 
 @torch.no_grad()
@@ -787,20 +788,19 @@ def action_diversity(motors: Tensor, n_observed: int) -> float:
 
 
 def policy_diagnostics(world: World, world_model, predictor, deployed: Rollout, babbling: Rollout, n_observed: int,
-                       device) -> dict:
-    """The standing diagnostics of a catching run, on its deployed episodes (docs/catching.md)."""
+                       device, babbling_blind_mse: Optional[float] = None) -> dict:
+    """The standing diagnostics of a catching run, on its deployed episodes (docs/catching.md);
+    `babbling_blind_mse` is the world model's blind MSE on `babbling` where it is already known."""
     out = {"action_diversity": {"policy": action_diversity(deployed.motors, n_observed),
                                 "babbling": action_diversity(babbling.motors, n_observed)},
            "ball_probe": None, "world_model_error": None}
     if predictor is not None:
         out["ball_probe"] = ball_probe(predictor, world, world_model, deployed, n_observed, device)
     if world_model is not None:
-        def blind_mse(r: Rollout) -> float:
-            p = views_of(world_model, r, n_observed, device)[:, n_observed:]
-            return float(((p - r.frames[:, n_observed:]) ** 2).mean())
-
-        out["world_model_error"] = {"policy_episodes_blind_mse": blind_mse(deployed),
-                                    "babbling_blind_mse": blind_mse(babbling)}
+        if babbling_blind_mse is None:
+            babbling_blind_mse = blind_mse(world_model, babbling, n_observed, device)
+        out["world_model_error"] = {"policy_episodes_blind_mse": blind_mse(world_model, deployed, n_observed, device),
+                                    "babbling_blind_mse": babbling_blind_mse}
         out["world_model_error"]["ratio"] = (out["world_model_error"]["policy_episodes_blind_mse"]
                                              / out["world_model_error"]["babbling_blind_mse"])
     return out
