@@ -5,8 +5,7 @@ for this host and starts the daemons. Where that is not possible the test is ski
 with the script's reason. Two sweeps go through the Slurm executor: one with
 the fake `nfwm train` of test_sweep.py, where one job is preempted (the signal Slurm
 sends before a time limit or a preemption), checkpoints, is requeued and resumes; one
-with the real `nfwm train` on a tiny config of four runs (the field's two seeds batched in
-one job), followed by the report.
+with the real `nfwm train` on a tiny config of four runs, followed by the report.
 """
 
 import json
@@ -106,7 +105,6 @@ experiments = ["prediction"]
 prediction_worlds = ["ballistic"]
 prediction_models = ["neural_field", "vae_lstm"]
 seeds = 2
-batch_seeds = ["prediction/neural_field"]
 
 [prediction.data]
 n_train = 16
@@ -139,9 +137,7 @@ def test_slurm_sweep_with_the_real_train_command_then_the_report(tmp_path, slurm
         assert "finished" in (runs / "prediction" / "ballistic" / model / "seed0" / "train.log").read_text()
     ends = [r for r in read_jsonl(runs / "sweep.jsonl") if r["event"] == "end"]
     assert len(ends) == 4 and {r["status"] for r in ends} == {"done"} and all(r["slurm_job"] for r in ends)
-    # The field's two seeds were one Slurm job, one batched training.
-    nf = [r for r in ends if "neural_field" in r["run"]]
-    assert len({r["slurm_job"] for r in nf}) == 1 and all(len(r["batch"]) == 2 for r in nf)
-    assert "submitted 3 job(s)" in out.stdout
+    assert len({r["slurm_job"] for r in ends}) == 4  # one Slurm job per run
+    assert "submitted 4 job(s)" in out.stdout
     report = runs / "report" / "report.md"
     assert report.exists() and f"report: {report}" in out.stdout

@@ -26,23 +26,17 @@ p = argparse.ArgumentParser()
 for name in ("--experiment", "--world", "--model", "--preset", "--runs", "--device"):
     p.add_argument(name)
 p.add_argument("--seed", type=int)
-p.add_argument("--seeds", default=None)
 p.add_argument("--set", action="append", default=[])
 p.add_argument("--no-progress", action="store_true")
 a = p.parse_args()
 sets = {k: v.strip('"') for k, _, v in (s.partition("=") for s in a.set)}
-seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else [a.seed]
-keys = [f"{a.experiment}/{a.world}/{a.model}/seed{k}" for k in seeds]
-key = keys[0]  # a batched job keeps its state in its first run
+key = f"{a.experiment}/{a.world}/{a.model}/seed{a.seed}"
 run = os.path.join(a.runs, key)
-for k in keys:
-    os.makedirs(os.path.join(a.runs, k), exist_ok=True)
+os.makedirs(run, exist_ok=True)
 
 with open(sets["extra.fake_calls"], "a") as f:
-    for k in keys:
-        f.write(json.dumps({"run": k, "pid": os.getpid(), "threads": sets.get("train.threads"),
-                            "omp": os.environ.get("OMP_NUM_THREADS"), "preset": a.preset,
-                            "batch": keys if a.seeds else None}) + "\n")
+    f.write(json.dumps({"run": key, "pid": os.getpid(), "threads": sets.get("train.threads"),
+                        "omp": os.environ.get("OMP_NUM_THREADS"), "preset": a.preset}) + "\n")
 if key in sets.get("extra.fake_fail", "").split(","):
     print(f"fake failure of {key}", file=sys.stderr)
     sys.exit(1)
@@ -62,10 +56,8 @@ for step in range(start, steps):
         sys.exit(143)
     print(f"step {step}", flush=True)
     time.sleep(float(sets.get("extra.fake_step_s", "0.05")))
-for k in keys:
-    out = os.path.join(a.runs, k)
-    json.dump({"run": k, "resumed_from": start, "steps": steps}, open(os.path.join(out, ".m.tmp"), "w"))
-    os.replace(os.path.join(out, ".m.tmp"), os.path.join(out, "metrics.json"))
+json.dump({"run": key, "resumed_from": start, "steps": steps}, open(os.path.join(run, ".m.tmp"), "w"))
+os.replace(os.path.join(run, ".m.tmp"), os.path.join(run, "metrics.json"))
 '''
 
 PRESET = """
@@ -147,21 +139,6 @@ def test_grid_reads_the_sweep_table_and_arguments_replace_it():
     assert only[0].run_dir("runs") == Path("runs/catching/arm/neural_field/seed0")
 
 
-def test_batched_cells_become_one_job_per_world():
-    specs = sweep.grid({"sweep": {"experiments": ["prediction"], "batch_seeds": ["prediction/neural_field"]}})
-    jobs = sweep.jobs_of(specs, ["prediction/neural_field"])
-    assert [sweep._job_name(j) for j in jobs] == [
-        "prediction/ballistic/neural_field/seeds0,1,2", "prediction/ballistic/vae_lstm/seed0",
-        "prediction/ballistic/vae_lstm/seed1", "prediction/ballistic/vae_lstm/seed2",
-        "prediction/puck/neural_field/seeds0,1,2", "prediction/puck/vae_lstm/seed0",
-        "prediction/puck/vae_lstm/seed1", "prediction/puck/vae_lstm/seed2"]
-    assert sorted(s for j in jobs for s in j) == sorted(specs)
-    assert all(len(j) == 1 for j in sweep.jobs_of(specs))  # nothing batched by default
-    ctx = sweep._Context("/r", "quick", [], ["nfwm", "train"], None, 1, "local")
-    argv = ctx.argv(jobs[0])
-    assert argv[argv.index("--seeds") + 1] == "0,1,2" and "--seed" not in argv
-
-
 @pytest.mark.parametrize("table, named", [
     ({"seed": 3}, "sweep.seed"),
     ({"prediction_world": ["ballistic"]}, "sweep.prediction_world"),
@@ -173,9 +150,6 @@ def test_batched_cells_become_one_job_per_world():
     ({"catching_models": ["physics", "physics"]}, "sweep.catching_models"),
     ({"prediction_worlds": ["ball istic"]}, "sweep.prediction_worlds"),
     ({"experiments": ["predict"]}, "sweep.experiments"),
-    ({"batch_seeds": ["prediction/vae_lstm"]}, "sweep.batch_seeds"),
-    ({"batch_seeds": ["catching/neural_field"]}, "sweep.batch_seeds"),
-    ({"batch_seeds": "prediction/neural_field"}, "sweep.batch_seeds"),
 ])
 def test_bad_sweep_keys_name_the_key(table, named):
     with pytest.raises(NfwmError, match=named.replace(".", r"\.")):
@@ -227,39 +201,6 @@ def test_runs_every_run_then_skips_finished_ones(setup):
     again = run_sweep(setup, jobs=2)
     assert again.returncode == 0 and set(again.statuses.values()) == {"finished"}
     assert len(calls_of(setup["calls"])) == 3
-
-
-def test_batched_seeds_train_in_one_process_and_log_each_run(setup):
-    setup["preset"].write_text(PRESET.format(seeds=3).replace("[sweep]", '[sweep]\nbatch_seeds = ["prediction/neural_field"]'))
-    done_before = setup["runs"] / "prediction/ballistic/neural_field/seed2"
-    done_before.mkdir(parents=True)
-    (done_before / "metrics.json").write_text("{}")
-    result = run_sweep(setup, jobs=2)
-    assert result.returncode == 0
-    assert result.statuses.pop("prediction/ballistic/neural_field/seed2") == "finished"
-    assert set(result.statuses.values()) == {"done"} and len(result.statuses) == 5
-    calls = calls_of(setup["calls"])
-    nf = [c for c in calls if "neural_field" in c["run"]]
-    batch = ["prediction/ballistic/neural_field/seed0", "prediction/ballistic/neural_field/seed1"]
-    assert len({c["pid"] for c in nf}) == 1 and [c["run"] for c in nf] == batch and nf[0]["batch"] == batch
-    assert all(c["batch"] is None for c in calls if "vae_lstm" in c["run"])
-    log = read_jsonl(setup["runs"] / "sweep.jsonl")
-    ends = {r["run"]: r for r in log if r["event"] == "end"}
-    for key in batch:
-        assert ends[key]["batch"] == batch and ends[key]["status"] == "done"
-        assert ends[key]["wall_s"] == pytest.approx(ends[key]["job_wall_s"] / 2, abs=2e-3)
-    assert log[0]["batched"] == ["prediction/ballistic/neural_field/seeds0,1"]
-    first_log = setup["runs"] / batch[0] / "train.log"
-    assert "step 2" in first_log.read_text()
-    assert str(first_log) in (setup["runs"] / batch[1] / "train.log").read_text()
-
-
-def test_no_batch_seeds_trains_each_run_alone(setup):
-    setup["preset"].write_text(PRESET.format(seeds=2).replace("[sweep]", '[sweep]\nbatch_seeds = ["prediction/neural_field"]'))
-    result = run_sweep(setup, jobs=2, batch_seeds=False)
-    assert result.returncode == 0
-    calls = calls_of(setup["calls"])
-    assert len({c["pid"] for c in calls}) == 4 and all(c["batch"] is None for c in calls)
 
 
 def test_failed_run_is_reported_and_the_others_still_run(setup, capsys):
@@ -342,31 +283,6 @@ def test_sigterm_checkpoints_the_runs_and_a_rerun_resumes_them(setup):
         assert json.loads((setup["runs"] / key / "metrics.json").read_text())["resumed_from"] > 0
 
 
-def test_sigterm_interrupts_a_batched_job_and_a_rerun_resumes_it(setup):
-    setup["preset"].write_text(PRESET.format(seeds=2).replace("[sweep]", '[sweep]\nbatch_seeds = ["prediction/neural_field"]'))
-    setup["overrides"] += ["extra.fake_steps=100", "extra.fake_step_s=0.05"]
-    proc = subprocess.Popen(cli_command(setup, "--jobs", "1"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
-    deadline = time.time() + 30
-    while not calls_of(setup["calls"]) and time.time() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.3)
-    proc.send_signal(signal.SIGTERM)
-    out = proc.communicate(timeout=60)[0]
-    assert proc.returncode == 143, out
-    batch = ["prediction/ballistic/neural_field/seed0", "prediction/ballistic/neural_field/seed1"]
-    assert [c["run"] for c in calls_of(setup["calls"])] == batch  # the first job: both seeds, one process
-    ends = {r["run"]: r for r in read_jsonl(setup["runs"] / "sweep.jsonl") if r["event"] == "end"}
-    assert set(ends) == set(batch) and {r["status"] for r in ends.values()} == {"interrupted"}
-    assert json.loads((setup["runs"] / batch[0] / "checkpoint.json").read_text())["step"] > 0
-
-    setup["overrides"][-2] = "extra.fake_steps=10"
-    result = run_sweep(setup, jobs=1)
-    assert result.returncode == 0 and set(result.statuses.values()) == {"done"}
-    for key in batch:
-        assert json.loads((setup["runs"] / key / "metrics.json").read_text())["resumed_from"] > 0
-
-
 def test_report_is_written_when_every_run_finished(setup, monkeypatch, capsys):
     import types
 
@@ -419,19 +335,19 @@ def test_slurm_job_checkpoints_its_training_and_requeues_itself(setup):
                          setup["train_cmd"], None, 1, "slurm")
     spec = sweep.RunSpec("prediction", "ballistic", "neural_field", 0)
     key = spec.key
-    job = sweep.SlurmRun(ctx, (spec,), grace_s=20)
+    job = sweep.SlurmRun(ctx, spec, grace_s=20)
     fd = sweep._try_lock(spec.run_dir(runs))
-    job._running = sweep._start(ctx, (spec,), [fd], new_session=False)
+    job._running = sweep._start(ctx, spec, fd, new_session=False)
     while not calls_of(setup["calls"]):
         time.sleep(0.05)
     time.sleep(0.2)
     assert sweep._is_locked(spec.run_dir(runs))
     again = pickle.loads(pickle.dumps(job))  # what submitit stores: no process inside
-    assert again._running is None and again.job == (spec,)
+    assert again._running is None and again.spec == spec
 
     delayed = job.checkpoint()
     assert isinstance(delayed, DelayedSubmission) and isinstance(delayed.function, sweep.SlurmRun)
-    assert delayed.function.job == (spec,) and delayed.function._running is None
+    assert delayed.function.spec == spec and delayed.function._running is None
     assert json.loads((spec.run_dir(runs) / "checkpoint.json").read_text())["step"] > 0
     assert not sweep._is_locked(spec.run_dir(runs))
     end = read_jsonl(runs / "sweep.jsonl")[-1]

@@ -48,7 +48,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from .config import EXPERIMENTS, load_preset, parse_override, resolve
-from .experiments import BATCHED_EXPERIMENTS, BATCHED_MODELS, is_finished, run_dir_for
+from .experiments import is_finished, run_dir_for
 from .io import NfwmError, append_jsonl, file_lock
 
 CATCHING_WORLD = "arm"
@@ -60,15 +60,8 @@ SWEEP_DEFAULTS: dict = {
     "prediction_worlds": ["ballistic", "puck"],
     "prediction_models": ["neural_field", "vae_lstm"],
     "catching_models": ["neural_field", "vae_lstm", "physics"],
-    "batch_seeds": [],
 }
-"""The keys of a preset's [sweep] table and their defaults. `seeds` runs seeds 0..seeds-1.
-`batch_seeds` lists "experiment/model" cells whose seeds of each world train in one
-process as one batched model (`nfwm train --seeds`, `nfwm.batched`), e.g.
-["prediction/neural_field"]."""
-
-BATCHABLE = tuple(f"{e}/{m}" for e in BATCHED_EXPERIMENTS for m in BATCHED_MODELS)
-"""The cells `batch_seeds` may name: ("prediction/neural_field",)."""
+"""The keys of a preset's [sweep] table and their defaults. `seeds` runs seeds 0..seeds-1."""
 
 LOG_FILE = "sweep.jsonl"
 TRAIN_LOG = "train.log"
@@ -177,11 +170,6 @@ def sweep_settings(preset: dict, name: str = "preset") -> dict:
             raise NfwmError(f"{name}: unknown key 'sweep.{key}' (allowed: {allowed})")
         if key == "seeds":
             out[key] = _check_seeds(value, where)
-        elif key == "batch_seeds":
-            if not isinstance(value, list) or any(v not in BATCHABLE for v in value) or len(set(value)) != len(value):
-                raise NfwmError(f"{where} must be a list of distinct cells from {list(BATCHABLE)} (or []), "
-                                f"got {_describe(value)}")
-            out[key] = list(value)
         else:
             out[key] = _check_names(value, where, _allowed_names(key))
     return out
@@ -213,28 +201,6 @@ def grid(preset: dict, seeds: int | None = None, experiments=None, name: str = "
     return specs
 
 
-Job = tuple
-"""The runs one `nfwm train` process trains: one RunSpec, or the seeds of one batched cell."""
-
-
-def jobs_of(specs: list[RunSpec], batch_seeds=()) -> list[Job]:
-    """The specs as jobs: each cell named in batch_seeds ("experiment/model") one job per world
-    holding its seeds, every other run a job of its own; in the order of their first run."""
-    groups: dict = {}
-    for spec in specs:
-        cell = f"{spec.experiment}/{spec.model}"
-        key = (spec.experiment, spec.world, spec.model) if cell in batch_seeds else spec
-        groups.setdefault(key, []).append(spec)
-    return [tuple(g) for g in groups.values()]
-
-
-def _job_name(job: Job) -> str:
-    if len(job) == 1:
-        return job[0].key
-    first = job[0]
-    return f"{first.experiment}/{first.world}/{first.model}/seeds{','.join(str(s.seed) for s in job)}"
-
-
 # ---------------------------------------------------------------------------
 # One job: its locks, its `nfwm train` process, its log lines. Shared by both executors.
 
@@ -262,32 +228,6 @@ def _try_lock(run_dir: Path) -> int | None:
         os.close(fd)
         return None
     return fd
-
-
-def _try_lock_job(ctx: "_Context", job: Job) -> list[int] | None:
-    """The locks of every run of a job, or None (and none held) if another process holds one."""
-    fds = []
-    for spec in job:
-        fd = _try_lock(spec.run_dir(ctx.runs_dir))
-        if fd is None:
-            for taken in fds:
-                os.close(taken)
-            return None
-        fds.append(fd)
-    return fds
-
-
-def _unfinished(ctx: "_Context", job: Job, fds: list[int]) -> tuple[Job, list[int], list[RunSpec]]:
-    """Drop the runs of a locked job that finished meanwhile (releasing their locks)."""
-    left, kept, done = [], [], []
-    for spec, fd in zip(job, fds):
-        if is_finished(spec.run_dir(ctx.runs_dir)):
-            os.close(fd)
-            done.append(spec)
-        else:
-            left.append(spec)
-            kept.append(fd)
-    return tuple(left), kept, done
 
 
 def _is_locked(run_dir: Path) -> bool:
@@ -325,11 +265,9 @@ class _Context:
     executor: str
     """local or slurm, for the log."""
 
-    def argv(self, job: Job) -> list[str]:
-        spec = job[0]
-        seeds = ["--seed", str(spec.seed)] if len(job) == 1 else ["--seeds", ",".join(str(s.seed) for s in job)]
+    def argv(self, spec: RunSpec) -> list[str]:
         argv = [*self.train_cmd, "--experiment", spec.experiment, "--world", spec.world, "--model", spec.model,
-                *seeds, "--preset", self.preset, "--runs", self.runs_dir, "--no-progress"]
+                "--seed", str(spec.seed), "--preset", self.preset, "--runs", self.runs_dir, "--no-progress"]
         for text in self.overrides:
             argv += ["--set", text]
         if self.device:
@@ -350,79 +288,60 @@ class _Context:
 
 @dataclass
 class _Running:
-    """A started training of a job."""
+    """A started training of a run."""
 
-    job: Job
+    spec: RunSpec
     proc: subprocess.Popen
-    lock_fds: list
+    lock_fd: int
     started: float
     log_path: Path
     signalled: int = 0
 
 
-def _start(ctx: _Context, job: Job, lock_fds: list[int], new_session: bool, extra: dict | None = None) -> _Running:
-    """Start `nfwm train` for a job whose locks the caller holds; raises OSError if it cannot start.
-
-    A batched job's output goes to the first run's train.log; the others' logs say where.
-    """
-    log_path = job[0].run_dir(ctx.runs_dir) / TRAIN_LOG
-    argv = ctx.argv(job)
-    header = f"\n=== {_now()} on {socket.gethostname()}: {shlex.join(argv)}\n"
-    for spec in job[1:]:
-        with open(spec.run_dir(ctx.runs_dir) / TRAIN_LOG, "a") as other:
-            other.write(f"{header}=== seeds trained together in one process; its output is in {log_path}\n")
+def _start(ctx: _Context, spec: RunSpec, lock_fd: int, new_session: bool, extra: dict | None = None) -> _Running:
+    """Start `nfwm train` for a run whose lock the caller holds; raises OSError if it cannot start."""
+    log_path = spec.run_dir(ctx.runs_dir) / TRAIN_LOG
+    argv = ctx.argv(spec)
     with open(log_path, "ab") as log:
-        log.write(header.encode())
+        log.write(f"\n=== {_now()} on {socket.gethostname()}: {shlex.join(argv)}\n".encode())
         log.flush()
-        # The lock descriptors are inherited: if this launcher dies, the training keeps its runs locked.
+        # The lock descriptor is inherited: if this launcher dies, the training keeps its run locked.
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                env=ctx.env(), pass_fds=tuple(lock_fds), start_new_session=new_session)
-    batch = {"batch": [s.key for s in job]} if len(job) > 1 else {}
-    for spec in job:
-        ctx.log({"event": "start", "run": spec.key, "host": socket.gethostname(), "pid": proc.pid,
-                 "executor": ctx.executor, **batch, **(extra or {})})
-    return _Running(job, proc, list(lock_fds), time.monotonic(), log_path)
+                                env=ctx.env(), pass_fds=(lock_fd,), start_new_session=new_session)
+    ctx.log({"event": "start", "run": spec.key, "host": socket.gethostname(), "pid": proc.pid,
+             "executor": ctx.executor, **(extra or {})})
+    return _Running(spec, proc, lock_fd, time.monotonic(), log_path)
 
 
-def _end(ctx: _Context, r: _Running, rc: int, stopping: bool, extra: dict | None = None) -> dict:
-    """Log the end of a job's training and release its locks; returns {run key: (status, a sentence)}.
-
-    Each run of a batched job is logged with its share of the job's wall time (wall / K),
-    so that run times add up to the time spent, and the whole as `job_wall_s`.
-    """
+def _end(ctx: _Context, r: _Running, rc: int, stopping: bool, extra: dict | None = None) -> tuple[str, str]:
+    """Log the end of a run's training and release its lock; returns (status, a sentence)."""
     wall = time.monotonic() - r.started
-    batch = {"batch": [s.key for s in r.job], "job_wall_s": round(wall, 3)} if len(r.job) > 1 else {}
-    out = {}
-    for spec in r.job:
-        if rc == 0 and is_finished(spec.run_dir(ctx.runs_dir)):
-            status, why = "done", "finished"
-        elif rc == 0:
-            status, why = "failed", "exit 0 without writing metrics.json"
-        elif rc in (INTERRUPTED, 130) or (stopping and rc < 0):
-            status, why = "interrupted", f"{_exit_text(rc)}, checkpointed: rerun to resume"
-        else:
-            status, why = "failed", _exit_text(rc)
-        ctx.log({"event": "end", "run": spec.key, "status": status, "returncode": rc,
-                 "wall_s": round(wall / len(r.job), 3), "log": str(r.log_path), "host": socket.gethostname(),
-                 **batch, **(extra or {})})
-        out[spec.key] = (status, why)
-    for fd in r.lock_fds:
-        os.close(fd)
-    return out
+    if rc == 0 and is_finished(r.spec.run_dir(ctx.runs_dir)):
+        status, why = "done", "finished"
+    elif rc == 0:
+        status, why = "failed", "exit 0 without writing metrics.json"
+    elif rc in (INTERRUPTED, 130) or (stopping and rc < 0):
+        status, why = "interrupted", f"{_exit_text(rc)}, checkpointed: rerun to resume"
+    else:
+        status, why = "failed", _exit_text(rc)
+    ctx.log({"event": "end", "run": r.spec.key, "status": status, "returncode": rc, "wall_s": round(wall, 3),
+             "log": str(r.log_path), "host": socket.gethostname(), **(extra or {})})
+    os.close(r.lock_fd)
+    return status, why
 
 
 # ---------------------------------------------------------------------------
 # The local executor: K `nfwm train` processes at a time, scheduled from this process.
 
-def _run_local(ctx: _Context, todo: list[Job], jobs: int, progress: bool, poll_s: float) -> tuple[dict, int]:
+def _run_local(ctx: _Context, todo: list[RunSpec], jobs: int, progress: bool, poll_s: float) -> tuple[dict, int]:
     """Train every unfinished run, `jobs` processes at a time; returns ({run key: status}, the
     signal that stopped it or 0)."""
     from tqdm import tqdm
 
     statuses: dict[str, str] = {}
     pending = deque(todo)
-    waiting: list[Job] = []  # locked by another sweep: tried again once nothing else is left
-    running: dict[Job, _Running] = {}
+    waiting: list[RunSpec] = []  # locked by another sweep: tried again once nothing else is left
+    running: dict[RunSpec, _Running] = {}
     stop = {"signum": 0, "count": 0}
     announced_wait = False
 
@@ -433,7 +352,7 @@ def _run_local(ctx: _Context, todo: list[Job], jobs: int, progress: bool, poll_s
 
     in_main = threading.current_thread() is threading.main_thread()
     previous = {s: signal.signal(s, on_signal) for s in _STOP_SIGNALS} if in_main else {}
-    bar = tqdm(total=sum(len(j) for j in todo), desc="runs", unit="run", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=len(todo), desc="runs", unit="run", disable=not progress, dynamic_ncols=True)
     try:
         while pending or waiting or running:
             if stop["signum"]:
@@ -447,41 +366,38 @@ def _run_local(ctx: _Context, todo: list[Job], jobs: int, progress: bool, poll_s
                 if not running:
                     break
             while not stop["signum"] and pending and len(running) < jobs:
-                job = pending.popleft()
-                fds = _try_lock_job(ctx, job)
-                if fds is None:
-                    waiting.append(job)
+                spec = pending.popleft()
+                fd = _try_lock(spec.run_dir(ctx.runs_dir))
+                if fd is None:
+                    waiting.append(spec)
                     continue
-                job, fds, done = _unfinished(ctx, job, fds)  # finished by another sweep since we looked
-                for spec in done:
+                if is_finished(spec.run_dir(ctx.runs_dir)):  # finished by another sweep since we looked
+                    os.close(fd)
                     statuses[spec.key] = "finished"
                     bar.update()
-                if not job:
                     continue
                 try:
-                    running[job] = _start(ctx, job, fds, new_session=True)
+                    running[spec] = _start(ctx, spec, fd, new_session=True)
                 except OSError as exc:
-                    for fd in fds:
-                        os.close(fd)
-                    for spec in job:
-                        statuses[spec.key] = "failed"
-                        bar.update()
-                    tqdm.write(f"FAILED {_job_name(job)}: cannot start {ctx.train_cmd[0]}: {exc}", file=sys.stderr)
-            for job, r in list(running.items()):
+                    os.close(fd)
+                    statuses[spec.key] = "failed"
+                    bar.update()
+                    tqdm.write(f"FAILED {spec.key}: cannot start {ctx.train_cmd[0]}: {exc}", file=sys.stderr)
+            for spec, r in list(running.items()):
                 rc = r.proc.poll()
                 if rc is None:
                     continue
-                del running[job]
-                for key, (status, why) in _end(ctx, r, rc, bool(stop["signum"])).items():
-                    statuses[key] = status
-                    if status != "done":
-                        tqdm.write(f"{status.upper()} {key} ({why}): see {r.log_path}", file=sys.stderr)
-                    bar.update()
+                del running[spec]
+                status, why = _end(ctx, r, rc, bool(stop["signum"]))
+                statuses[spec.key] = status
+                if status != "done":
+                    tqdm.write(f"{status.upper()} {spec.key} ({why}): see {r.log_path}", file=sys.stderr)
+                bar.update()
             bar.set_postfix(running=len(running), failed=sum(s == "failed" for s in statuses.values()), refresh=False)
             if not pending and waiting and len(running) < jobs and not stop["signum"]:
                 if not announced_wait:
                     tqdm.write(f"waiting for {len(waiting)} job(s) that another sweep is training: "
-                               f"{', '.join(_job_name(j) for j in waiting[:3])}{' ...' if len(waiting) > 3 else ''}")
+                               f"{', '.join(s.key for s in waiting[:3])}{' ...' if len(waiting) > 3 else ''}")
                     announced_wait = True
                 pending.extend(waiting)
                 waiting.clear()
@@ -490,9 +406,8 @@ def _run_local(ctx: _Context, todo: list[Job], jobs: int, progress: bool, poll_s
         bar.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
-    for job in list(pending) + waiting:
-        for spec in job:
-            statuses.setdefault(spec.key, "not_started")
+    for spec in list(pending) + waiting:
+        statuses.setdefault(spec.key, "not_started")
     return statuses, stop["signum"]
 
 
@@ -516,8 +431,7 @@ def _submitit():
 
 
 class SlurmRun:
-    """One job (a run, or batched seeds) as a Slurm job: `nfwm train` under its runs' locks,
-    requeued on timeout or preemption.
+    """One run as a Slurm job: `nfwm train` under the run's lock, requeued on timeout or preemption.
 
     submitit calls the job with no arguments. On the signal Slurm sends before a time limit
     or a preemption, submitit calls `checkpoint`: it has `nfwm train` checkpoint and exit,
@@ -525,15 +439,15 @@ class SlurmRun:
     The requeued job finds the checkpoint and `nfwm train` resumes the run.
     """
 
-    def __init__(self, ctx: _Context, job: Job, grace_s: float = 60.0):
+    def __init__(self, ctx: _Context, spec: RunSpec, grace_s: float = 60.0):
         self.ctx = ctx
-        self.job = tuple(job)
+        self.spec = spec
         self.grace_s = grace_s  # under submitit's 90 s between the signal and the kill
         self._running: _Running | None = None
 
     def __getstate__(self):
         # The training process belongs to this job only; a requeued job starts its own.
-        return {"ctx": self.ctx, "job": self.job, "grace_s": self.grace_s, "_running": None}
+        return {"ctx": self.ctx, "spec": self.spec, "grace_s": self.grace_s, "_running": None}
 
     @staticmethod
     def _job_ids() -> dict:
@@ -544,21 +458,19 @@ class SlurmRun:
         return {"slurm_job": job, "restart": int(env.get("SLURM_RESTART_COUNT", "0") or 0)}
 
     def __call__(self) -> dict:
-        """{"status": "busy"} if another process holds a run's lock, else {"runs": {key: {status, why, ...}}}."""
-        fds = _try_lock_job(self.ctx, self.job)
-        if fds is None:
+        """{"status": "busy"} if another process holds the run's lock, else {"runs": {key: {status, why, ...}}}."""
+        key = self.spec.key
+        fd = _try_lock(self.spec.run_dir(self.ctx.runs_dir))
+        if fd is None:
             return {"status": "busy"}
-        job, fds, done = _unfinished(self.ctx, self.job, fds)
-        runs = {spec.key: {"status": "finished"} for spec in done}
-        if not job:
-            return {"runs": runs}
+        if is_finished(self.spec.run_dir(self.ctx.runs_dir)):
+            os.close(fd)
+            return {"runs": {key: {"status": "finished"}}}
         try:
-            r = self._running = _start(self.ctx, job, fds, new_session=False, extra=self._job_ids())
+            r = self._running = _start(self.ctx, self.spec, fd, new_session=False, extra=self._job_ids())
         except OSError as exc:
-            for fd in fds:
-                os.close(fd)
-            why = f"cannot start {self.ctx.train_cmd[0]}: {exc}"
-            return {"runs": {**runs, **{spec.key: {"status": "failed", "why": why} for spec in job}}}
+            os.close(fd)
+            return {"runs": {key: {"status": "failed", "why": f"cannot start {self.ctx.train_cmd[0]}: {exc}"}}}
         # Poll rather than wait(): `checkpoint` runs in a signal handler on this thread and
         # must be able to reap the process itself.
         while (rc := r.proc.poll()) is None:
@@ -571,10 +483,8 @@ class SlurmRun:
             while time.monotonic() < deadline:
                 time.sleep(0.5)
         self._running = None
-        ends = _end(self.ctx, r, rc, stopping=False, extra=self._job_ids())
-        runs.update({key: {"status": status, "why": why, "returncode": rc, "log": str(r.log_path)}
-                     for key, (status, why) in ends.items()})
-        return {"runs": runs}
+        status, why = _end(self.ctx, r, rc, stopping=False, extra=self._job_ids())
+        return {"runs": {key: {"status": status, "why": why, "returncode": rc, "log": str(r.log_path)}}}
 
     def checkpoint(self, *args, **kwargs):
         from submitit.helpers import DelayedSubmission
@@ -598,15 +508,12 @@ class SlurmRun:
                         rc = r.proc.returncode = os.waitstatus_to_exitcode(status)
                         break
                     time.sleep(0.2)
-            wall = time.monotonic() - r.started
-            for spec in r.job:
-                self.ctx.log({"event": "end", "run": spec.key, "status": "requeued",
-                              "returncode": rc, "wall_s": round(wall / len(r.job), 3),
-                              "log": str(r.log_path), "host": socket.gethostname(), **self._job_ids()})
-            for fd in r.lock_fds:
-                os.close(fd)
+            self.ctx.log({"event": "end", "run": r.spec.key, "status": "requeued", "returncode": rc,
+                          "wall_s": round(time.monotonic() - r.started, 3), "log": str(r.log_path),
+                          "host": socket.gethostname(), **self._job_ids()})
+            os.close(r.lock_fd)
             self._running = None
-        return DelayedSubmission(SlurmRun(self.ctx, self.job, self.grace_s), *args, **kwargs)
+        return DelayedSubmission(SlurmRun(self.ctx, self.spec, self.grace_s), *args, **kwargs)
 
 
 def _slurm_executor(ctx: _Context, opts: SlurmOptions, jobs: int | None):
@@ -660,9 +567,9 @@ def _squeue_ids() -> set[str] | None:
     return set(out.stdout.split()) if out.returncode == 0 else None
 
 
-def _run_slurm(ctx: _Context, todo: list[Job], opts: SlurmOptions, jobs: int | None,
+def _run_slurm(ctx: _Context, todo: list[RunSpec], opts: SlurmOptions, jobs: int | None,
                progress: bool, poll_s: float) -> tuple[dict, int]:
-    """Submit the unfinished jobs as a job array and wait; returns ({run key: status}, 0)."""
+    """Submit the unfinished runs as a job array and wait; returns ({run key: status}, 0)."""
     from tqdm import tqdm
 
     executor = _slurm_executor(ctx, opts, jobs)
@@ -677,7 +584,7 @@ def _run_slurm(ctx: _Context, todo: list[Job], opts: SlurmOptions, jobs: int | N
 
     in_main = threading.current_thread() is threading.main_thread()
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGHUP)} if in_main else {}
-    bar = tqdm(total=sum(len(j) for j in todo), desc="runs", unit="run", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=len(todo), desc="runs", unit="run", disable=not progress, dynamic_ncols=True)
 
     def settle(key: str, status: str, why: str = "", log: str = "", job=None) -> None:
         statuses[key] = status
@@ -691,18 +598,13 @@ def _run_slurm(ctx: _Context, todo: list[Job], opts: SlurmOptions, jobs: int | N
     try:
         while queue:
             ready, held = [], []
-            for job in queue:
-                if any(_is_locked(spec.run_dir(ctx.runs_dir)) for spec in job):
-                    held.append(job)
-                    continue
-                left = []
-                for spec in job:
-                    if is_finished(spec.run_dir(ctx.runs_dir)):
-                        settle(spec.key, "finished")
-                    else:
-                        left.append(spec)
-                if left:
-                    ready.append(tuple(left))
+            for spec in queue:
+                if _is_locked(spec.run_dir(ctx.runs_dir)):
+                    held.append(spec)
+                elif is_finished(spec.run_dir(ctx.runs_dir)):
+                    settle(spec.key, "finished")
+                else:
+                    ready.append(spec)
             queue = held
             if not ready:
                 if held:
@@ -710,28 +612,27 @@ def _run_slurm(ctx: _Context, todo: list[Job], opts: SlurmOptions, jobs: int | N
                 continue
             try:
                 with executor.batch():
-                    submitted = {job: executor.submit(SlurmRun(ctx, job)) for job in ready}
+                    submitted = {spec: executor.submit(SlurmRun(ctx, spec)) for spec in ready}
             except Exception as exc:  # sbatch refused: a bad partition, time or option
                 raise NfwmError(f"sbatch refused the job array: {str(exc).strip().splitlines()[-1]}") from None
             array_id = next(iter(submitted.values())).job_id.split("_")[0]
             tqdm.write(f"submitted {len(submitted)} job(s) as Slurm job array {array_id} "
                        f"(logs in {Path(executor.folder).parent}); waiting")
-            missing: dict[Job, int] = {}
+            missing: dict[RunSpec, int] = {}
             last_queue_check = time.monotonic()
             while submitted:
-                for runs_job, job in list(submitted.items()):
+                for spec, job in list(submitted.items()):
                     if not job.done():
                         continue
-                    del submitted[runs_job]
+                    del submitted[spec]
                     try:
                         result = job.result()
                     except Exception as exc:  # the job died outside the training: see its Slurm logs
                         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-                        for spec in runs_job:
-                            settle(spec.key, "failed", first, f"{job.paths.stderr} and {job.paths.stdout}", job)
+                        settle(spec.key, "failed", first, f"{job.paths.stderr} and {job.paths.stdout}", job)
                         continue
                     if result.get("status") == "busy":
-                        queue.append(runs_job)  # another sweep took it first: wait for it
+                        queue.append(spec)  # another sweep took it first: wait for it
                     else:
                         for key, r in result["runs"].items():
                             settle(key, r["status"], r.get("why", ""), r.get("log", ""))
@@ -740,16 +641,15 @@ def _run_slurm(ctx: _Context, todo: list[Job], opts: SlurmOptions, jobs: int | N
                 if submitted and time.monotonic() - last_queue_check > 30:
                     last_queue_check = time.monotonic()
                     ids = _squeue_ids()
-                    for runs_job, job in list(submitted.items()):
+                    for spec, job in list(submitted.items()):
                         if ids is None or job.state.upper() != "UNKNOWN" or job.job_id in ids:
-                            missing.pop(runs_job, None)
+                            missing.pop(spec, None)
                             continue
-                        missing[runs_job] = missing.get(runs_job, 0) + 1
-                        if missing[runs_job] >= 2 and not job.paths.result_pickle.exists():
-                            del submitted[runs_job]
+                        missing[spec] = missing.get(spec, 0) + 1
+                        if missing[spec] >= 2 and not job.paths.result_pickle.exists():
+                            del submitted[spec]
                             why = f"Slurm job {job.job_id} ended without a result: cancelled or killed"
-                            for spec in runs_job:
-                                settle(spec.key, "failed", why, f"{job.paths.stderr} and {job.paths.stdout}", job)
+                            settle(spec.key, "failed", why, f"{job.paths.stderr} and {job.paths.stdout}", job)
                 bar.set_postfix(queued=len(submitted), failed=sum(s == "failed" for s in statuses.values()),
                                 refresh=False)
                 if submitted:
@@ -807,15 +707,14 @@ def _write_report(runs_dir: Path) -> dict | None:
 def reproduce(preset: str | Path, runs_dir: str | Path = "runs", seeds: int | None = None,
               executor: str = "local", jobs: int | None = None, overrides=(), slurm: SlurmOptions | None = None,
               report: bool = True, experiments=None, device: str | None = None, train_cmd=None,
-              progress: bool = True, poll_s: float | None = None, batch_seeds: bool = True) -> SweepResult:
+              progress: bool = True, poll_s: float | None = None) -> SweepResult:
     """Run every unfinished run of the preset's grid, then write the report.
 
     executor "local" trains `jobs` runs at a time (default 1) in subprocesses here; "slurm"
     submits them as a job array sized by `slurm` (`jobs`: at most that many at once).
     `overrides` are `--set key=value` texts for every run; `train_cmd` replaces
-    `python -m nfwm train` (a wrapper, a container). `batch_seeds=False` trains every run
-    in its own process even where the preset's sweep.batch_seeds batches seeds. See the
-    module docstring for the locking and resume guarantees.
+    `python -m nfwm train` (a wrapper, a container). See the module docstring for the
+    locking and resume guarantees.
     """
     if executor not in ("local", "slurm"):
         raise NfwmError(f"unknown executor {executor!r}: choose local or slurm")
@@ -851,23 +750,19 @@ def reproduce(preset: str | Path, runs_dir: str | Path = "runs", seeds: int | No
     ctx = _Context(str(runs), _preset_arg(preset), overrides, cmd, device, threads, executor)
     finished = [s for s in specs if is_finished(s.run_dir(runs))]
     todo = [s for s in specs if not is_finished(s.run_dir(runs))]
-    batched_cells = sweep_settings(table, f"preset {preset}")["batch_seeds"] if batch_seeds else []
-    todo_jobs = jobs_of(todo, batched_cells)
-    batched = [_job_name(j) for j in todo_jobs if len(j) > 1]
     print(f"sweep of preset {preset}: {len(specs)} runs in {runs}, {len(finished)} finished, {len(todo)} to run"
-          + (f" in {len(todo_jobs)} processes ({len(batched)} of them seeds batched)" if batched else "")
           + (f" ({jobs or 1} at a time, {threads} thread(s) each)" if executor == "local" and todo else ""))
     ctx.log({"event": "sweep_start", "preset": str(preset), "executor": executor, "jobs": jobs,
-             "runs": len(specs), "finished": len(finished), "to_run": len(todo), "batched": batched,
+             "runs": len(specs), "finished": len(finished), "to_run": len(todo),
              "overrides": overrides, "host": socket.gethostname(), "pid": os.getpid()})
     t0 = time.monotonic()
     statuses = {s.key: "finished" for s in finished}
     stopped = 0
     try:
         if todo and executor == "local":
-            done, stopped = _run_local(ctx, todo_jobs, jobs or 1, progress, 0.2 if poll_s is None else poll_s)
+            done, stopped = _run_local(ctx, todo, jobs or 1, progress, 0.2 if poll_s is None else poll_s)
         elif todo:
-            done, stopped = _run_slurm(ctx, todo_jobs, slurm, jobs, progress, 2.0 if poll_s is None else poll_s)
+            done, stopped = _run_slurm(ctx, todo, slurm, jobs, progress, 2.0 if poll_s is None else poll_s)
         else:
             done = {}
     except _Stopped as stop:
@@ -929,9 +824,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-cmd", default=None, metavar="CMD",
                         help="the command that trains one run (default: this Python's `-m nfwm train`), "
                              "e.g. 'apptainer exec nfwm.sif nfwm train'")
-    parser.add_argument("--no-batch-seeds", action="store_true",
-                        help="train every run in its own process, even the cells the preset's sweep.batch_seeds "
-                             "batches")
     parser.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = parser.add_argument_group("slurm (with --executor slurm)")
@@ -972,7 +864,7 @@ def main(args: argparse.Namespace) -> int:
     result = reproduce(args.preset, args.runs, seeds=args.seeds, executor=args.executor, jobs=args.jobs,
                        overrides=args.overrides, slurm=opts, report=not args.no_report,
                        experiments=args.experiments, device=args.device, train_cmd=train_cmd,
-                       progress=not args.no_progress, batch_seeds=not args.no_batch_seeds)
+                       progress=not args.no_progress)
     return result.returncode
 
 
