@@ -33,7 +33,7 @@ from matplotlib.lines import Line2D
 
 from ..io import NfwmError, atomic_write, read_jsonl
 from .macros import MOTOR_CHANNELS
-from .report import LABELS, finished_runs, lookup, read_json
+from .runs import LABELS, ROLLOUTS_FILE, lookup, npz_has, read_metrics, runs_of
 
 COLOURS = {"neural_field": "#2ca02c", "vae_lstm": "#ff7f0e", "conv_lstm": "#1f77b4", "physics": "0.35", "physics_predictor": "0.6"}
 TRUTH = "0.55"
@@ -66,23 +66,6 @@ def save(fig: Figure, out_dir: str | Path, name: str) -> list[Path]:
         atomic_write(path, buf.getvalue())
         paths.append(path)
     return paths
-
-
-def runs_of(runs_dir, experiment: str, world: str, models, need: str = "metrics.json") -> dict[str, dict[int, Path]]:
-    """{model: {seed: run dir}} of the finished runs that hold the file `need`, models with none left out."""
-    found = finished_runs(runs_dir)
-    out = {}
-    for m in models:
-        dirs = {s: d for s, d in found.get((experiment, world, m), {}).items() if (d / need).exists()}
-        if dirs:
-            out[m] = dirs
-    return out
-
-
-def npz_has(path: Path, key: str) -> bool:
-    """Whether the .npz file at path stores the array `key`."""
-    with np.load(path) as z:
-        return key in z.files
 
 
 def note_absent(notes, figure: str, wanted, have) -> None:
@@ -136,7 +119,7 @@ class _quiet:
 def fig_trajectories(runs_dir, out_dir, notes: Optional[list] = None, n_columns: int = 4) -> list[Path]:
     """Fig. 2: each column overlays one ballistic test sequence's true arc and each model's blind
     centroid path (one seed: the lowest that both models have)."""
-    by = runs_of(runs_dir, "prediction", "ballistic", PAPER_MODELS, need="rollouts.npz")
+    by = runs_of(runs_dir, "prediction", "ballistic", PAPER_MODELS, need=ROLLOUTS_FILE)
     if not by:
         raise MissingRuns("fig2_trajectories: no finished ballistic prediction run with rollouts.npz")
     note_absent(notes, "fig2_trajectories", PAPER_MODELS, by)
@@ -144,7 +127,7 @@ def fig_trajectories(runs_dir, out_dir, notes: Optional[list] = None, n_columns:
     data = {}
     for m, dirs in by.items():
         if seed in dirs:
-            with np.load(dirs[seed] / "rollouts.npz") as z:
+            with np.load(dirs[seed] / ROLLOUTS_FILE) as z:
                 data[m] = {k: z[k] for k in ("pred_centroids", "positions", "frames", "n_observed")}
     first = next(iter(data.values()))
     H, W = first["frames"].shape[-2:]
@@ -178,8 +161,8 @@ def fig_trajectories(runs_dir, out_dir, notes: Optional[list] = None, n_columns:
 def fig_arm_prediction(runs_dir, out_dir, notes: Optional[list] = None, n_blind_columns: int = 4) -> list[Path]:
     """Fig. 3: one held-out babbling sequence of the arm, true frames and each model's predictions
     at a few times; the dashed line separates the observed from the blind phase."""
-    by = runs_of(runs_dir, "catching", "arm", PAPER_MODELS + ("conv_lstm",), need="rollouts.npz")
-    by = {m: {s: d for s, d in dirs.items() if npz_has(d / "rollouts.npz", "preds")} for m, dirs in by.items()}
+    by = runs_of(runs_dir, "catching", "arm", PAPER_MODELS + ("conv_lstm",), need=ROLLOUTS_FILE)
+    by = {m: {s: d for s, d in dirs.items() if npz_has(d / ROLLOUTS_FILE, "preds")} for m, dirs in by.items()}
     by = {m: dirs for m, dirs in by.items() if dirs}
     if not by:
         raise MissingRuns("fig3_arm_prediction: no finished catching world-model run with predictions in rollouts.npz")
@@ -188,7 +171,7 @@ def fig_arm_prediction(runs_dir, out_dir, notes: Optional[list] = None, n_blind_
     rows = {}
     for m, dirs in by.items():
         if seed in dirs:
-            with np.load(dirs[seed] / "rollouts.npz") as z:
+            with np.load(dirs[seed] / ROLLOUTS_FILE) as z:
                 rows[m] = {k: z[k] for k in ("frames", "preds", "n_observed")}
     first = next(iter(rows.values()))
     frames, n_obs = first["frames"][0], int(first["n_observed"])  # (T, H, W)
@@ -230,7 +213,7 @@ def fig_policy_learning(runs_dir, out_dir, notes: Optional[list] = None) -> list
     by = runs_of(runs_dir, "catching", "arm", models)
     curves = {}
     for m, dirs in by.items():
-        cs = [lookup(read_json(d / "metrics.json"), "policy.curve") for d in dirs.values()]
+        cs = [lookup(read_metrics(d), "policy.curve") for d in dirs.values()]
         cs = [c for c in cs if c and c.get("step") and c.get("eval_step")]
         if cs:
             curves[m] = cs
@@ -361,11 +344,11 @@ def horizon_curves(experiment: str, world: str, dirs: dict[int, Path]) -> list[n
     out = []
     for d in dirs.values():
         if experiment == "prediction":
-            v = read_json(d / "metrics.json").get("mse_per_blind_step")
+            v = read_metrics(d).get("mse_per_blind_step")
             if v:
                 out.append(np.asarray(v, dtype=np.float64))
-        elif (d / "rollouts.npz").exists():
-            with np.load(d / "rollouts.npz") as z:
+        elif (d / ROLLOUTS_FILE).exists():
+            with np.load(d / ROLLOUTS_FILE) as z:
                 if "preds" in z.files:
                     n = int(z["n_observed"])
                     err = (z["preds"][:, n - 1:].astype(np.float64) - z["frames"][:, n:]) ** 2  # (k, T - n, H, W)
@@ -385,8 +368,8 @@ def fig_horizon_error(runs_dir, out_dir, notes: Optional[list] = None) -> list[P
             continue
         refs, n_ref = None, 0
         for d in (d for dirs in by.values() for d in dirs.values()):
-            if (d / "rollouts.npz").exists():
-                with np.load(d / "rollouts.npz") as z:
+            if (d / ROLLOUTS_FILE).exists():
+                with np.load(d / ROLLOUTS_FILE) as z:
                     refs, n_ref = per_step_references(z["frames"], int(z["n_observed"])), len(z["frames"])
                 break
         panels.append((world, got, refs, n_ref))

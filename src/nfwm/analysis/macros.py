@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from importlib import resources
 from typing import Callable, Mapping, Optional
 
+from .runs import lookup
+
 MISSING = r"\textbf{??}"
 """What a macro holds when its value was not measured: visible in the PDF, never a number."""
 
@@ -347,18 +349,6 @@ def paper_values() -> dict[str, float]:
 
 
 # --------------------------------------------------------------------------- writing
-
-
-def lookup(results: Mapping, key: str):
-    """results[key] for a flat dict with dotted keys, else the nested results["a"]["b"]...; None if absent."""
-    if key in results:
-        return results[key]
-    node = results
-    for part in key.split("."):
-        if not isinstance(node, Mapping) or part not in node:
-            return None
-        node = node[part]
-    return node
 
 
 def values_from_results(results: Mapping) -> dict[str, object]:

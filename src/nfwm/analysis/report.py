@@ -21,10 +21,8 @@ Command line: `nfwm report RUNS_DIR [--out DIR]` (add_arguments / main).
 
 from __future__ import annotations
 
-import json
 import math
 import re
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -32,8 +30,10 @@ import numpy as np
 
 from .. import __version__
 from ..io import NfwmError, atomic_write_json, atomic_write_text
+from ..runs import run_key
 from . import macros, metrics, stats
 from .macros import MACRO_SPECS, MOTOR_CHANNELS
+from .runs import LABELS, Run, find_runs, finished_runs, load_finished, lookup, per_seed, read_json  # noqa: F401 (re-exported)
 
 # The run groups whose numbers the paper's macros need: (experiment, world) -> models.
 EXPECTED = {
@@ -41,84 +41,12 @@ EXPECTED = {
     ("prediction", "puck"): ("neural_field", "vae_lstm"),
     ("catching", "arm"): ("neural_field", "vae_lstm", "physics"),
 }
-LABELS = {"neural_field": "neural field", "vae_lstm": "VAE-LSTM", "conv_lstm": "ConvLSTM", "physics": "physics baseline",
-          "physics_predictor": "physics, predictor-scored"}
 BOOT_SEED = 0
 """Seed of every bootstrap in the report: the same runs always give the same intervals."""
 N_BOOT = 10_000
 HIGH_TRANSFER = 0.8
 """A transfer efficiency at or above this is "high" (the paper: 91.6% for the neural field, 51.7% for the VAE-LSTM)."""
 SIGNIFICANCE = 0.05
-
-
-# --------------------------------------------------------------------------- finding the runs
-
-
-@dataclass(frozen=True)
-class Run:
-    """One run directory runs/<experiment>/<world>/<model>/seed<k>/."""
-
-    experiment: str
-    world: str
-    model: str
-    seed: int
-    path: Path
-
-    @property
-    def finished(self) -> bool:
-        return (self.path / "metrics.json").exists()
-
-    @property
-    def group(self) -> tuple[str, str, str]:
-        return (self.experiment, self.world, self.model)
-
-
-def find_runs(runs_dir: str | Path) -> list[Run]:
-    """Every run directory under runs_dir (finished or not), sorted by group then seed."""
-    root = Path(runs_dir)
-    runs = []
-    for d in root.glob("*/*/*/seed*"):
-        m = re.fullmatch(r"seed(\d+)", d.name)
-        if m and d.is_dir():
-            exp, world, model = d.relative_to(root).parts[:3]
-            runs.append(Run(exp, world, model, int(m.group(1)), d))
-    return sorted(runs, key=lambda r: (r.group, r.seed))
-
-
-def finished_runs(runs_dir: str | Path) -> dict[tuple[str, str, str], dict[int, Path]]:
-    """{(experiment, world, model): {seed: run directory}} of the finished runs."""
-    out: dict = {}
-    for r in find_runs(runs_dir):
-        if r.finished:
-            out.setdefault(r.group, {})[r.seed] = r.path
-    return out
-
-
-def read_json(path: Path) -> dict:
-    """A JSON file as a dict, or an NfwmError naming the file."""
-    try:
-        return json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise NfwmError(f"cannot read {path}: {exc}") from None
-
-
-def lookup(d, dotted: str):
-    """d["a"]["b"] for "a.b", or None where any part is absent."""
-    for part in dotted.split("."):
-        if not isinstance(d, dict) or part not in d:
-            return None
-        d = d[part]
-    return d
-
-
-def per_seed(metrics_by_seed: dict[int, dict], key: str) -> dict[int, float]:
-    """{seed: float(metrics[key])} of the seeds whose metrics hold a number at the dotted key."""
-    out = {}
-    for seed, m in sorted(metrics_by_seed.items()):
-        v = lookup(m, key)
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
-            out[seed] = float(v)
-    return out
 
 
 # --------------------------------------------------------------------------- statistics
@@ -242,17 +170,7 @@ def analyse(runs_dir: str | Path, n_boot: int = N_BOOT, seeds: Optional[list[int
     if not runs_dir.is_dir():
         raise NfwmError(f"runs directory {runs_dir} does not exist")
     runs = find_runs(runs_dir)
-    notes: list[str] = []
-    metrics_by: dict[tuple, dict[int, dict]] = {}
-    dirs_by: dict[tuple, dict[int, Path]] = {}
-    for r in runs:
-        if not r.finished:
-            continue
-        try:
-            metrics_by.setdefault(r.group, {})[r.seed] = read_json(r.path / "metrics.json")
-            dirs_by.setdefault(r.group, {})[r.seed] = r.path
-        except NfwmError as exc:
-            notes.append(str(exc))
+    metrics_by, dirs_by, notes = load_finished(runs)
     values: dict[str, dict[int, float]] = {}  # "prediction/ballistic/neural_field" -> {seed: value}
     res: dict = {}
     beyond: dict = {"bootstrap": {"n_boot": n_boot, "seed": BOOT_SEED, "level": 0.95},
@@ -369,10 +287,10 @@ def analyse(runs_dir: str | Path, n_boot: int = N_BOOT, seeds: Optional[list[int
                 missing_runs.append(f"{e}/{w}/{m}: no run")
             for s in (s for s in all_seeds if s not in done):
                 why = "metrics.json unreadable" if s in unreadable else "started, not finished" if s in started else "no run"
-                missing_runs.append(f"{e}/{w}/{m}/seed{s}: {why}")
+                missing_runs.append(f"{run_key(e, w, m, s)}: {why}")
     for r in runs:  # runs of groups beyond the paper that did not finish
         if not r.finished and r.model not in EXPECTED.get((r.experiment, r.world), ()):
-            missing_runs.append(f"{r.experiment}/{r.world}/{r.model}/seed{r.seed}: started, not finished")
+            missing_runs.append(f"{run_key(*r.group, r.seed)}: started, not finished")
 
     results = paper_results(res)
     findings = judge(results, bs)
