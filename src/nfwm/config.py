@@ -152,22 +152,33 @@ def _describe(value) -> str:
     return f"{type(value).__name__} {value!r}"
 
 
-def _check_value(key: str, value, hint, source: str):
-    """The value converted to the field's type, or an NfwmError naming the key."""
+def _check_value(key: str, value, hint, source: str, finite: bool = False):
+    """The value converted to the field's type, or an NfwmError naming the key (floats also finite if `finite`)."""
     where = f"{source}: " if source else ""
+    if dataclasses.is_dataclass(hint):
+        return parse_dataclass(hint, value, key, source, finite)
     if typing.get_origin(hint) is Literal:
         choices = typing.get_args(hint)
         if not isinstance(value, str) or value not in choices:
             raise NfwmError(f"{where}{key} must be one of {', '.join(map(repr, choices))}, got {_describe(value)}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise NfwmError(f"{where}{key} must be true or false, got {_describe(value)}")
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise NfwmError(f"{where}{key} must be an integer, got {_describe(value)}")
         return value
     if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise NfwmError(f"{where}{key} must be a number, got {_describe(value)}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (finite and not math.isfinite(value)):
+            raise NfwmError(f"{where}{key} must be a {'finite ' if finite else ''}number, got {_describe(value)}")
         return float(value)
+    if hint is tuple:
+        if not isinstance(value, (list, tuple)) or not value or \
+                any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in value):
+            raise NfwmError(f"{where}{key} must be a non-empty list of integers >= 1, got {_describe(value)}")
+        return tuple(value)
     if hint is str:
         if not isinstance(value, str):
             raise NfwmError(f"{where}{key} must be a string, got {_describe(value)}")
@@ -184,24 +195,37 @@ def _unknown(key: str, allowed, source: str) -> NfwmError:
     return NfwmError(f"{where}unknown key {key!r} (allowed: {', '.join(sorted(allowed))})")
 
 
+def check_fields(cls, table: dict, prefix: str, source: str = "", allowed=None, finite: bool = False) -> dict:
+    """A checked copy of a table of the dataclass `cls`'s fields: every key one of `allowed` (default: all
+    fields) and every value of its field's type, as a one-line NfwmError naming `prefix`.key otherwise."""
+    hints = typing.get_type_hints(cls)
+    allowed = [f.name for f in dataclasses.fields(cls)] if allowed is None else allowed
+    out = {}
+    for key, value in table.items():
+        if key not in allowed:
+            raise _unknown(f"{prefix}.{key}", [f"{prefix}.{a}" for a in allowed], source)
+        out[key] = _check_value(f"{prefix}.{key}", value, hints[key], source, finite)
+    return out
+
+
+def parse_dataclass(cls, table, prefix: str, source: str = "", finite: bool = True):
+    """An instance of the settings dataclass `cls` from a table (an experiment's `extra`), nested settings
+    dataclasses included; every key and type checked as `check_fields` does, floats finite by default."""
+    if not isinstance(table, dict):
+        where = f"{source}: " if source else ""
+        raise NfwmError(f"{where}{prefix} must be a table, got {_describe(table)}")
+    return cls(**check_fields(cls, table, prefix, source, finite=finite))
+
+
 def _check_section(name: str, table, source: str, allow_name: bool) -> dict:
     """Check one section table (data, train, model, extra) of a layer; returns a checked copy."""
     if not isinstance(table, dict):
         raise NfwmError(f"{source}: {name} must be a table, got {_describe(table)}")
     if name == "extra":
         return copy.deepcopy(table)
-    cls = SECTION_CLASSES[name]
-    hints = typing.get_type_hints(cls)
-    allowed = [f.name for f in dataclasses.fields(cls)]
-    if name == "model" and not allow_name:
-        # The model name is the `model` argument of resolve, not a layer setting.
-        allowed = ["kwargs"]
-    out = {}
-    for key, value in table.items():
-        if key not in allowed:
-            raise _unknown(f"{name}.{key}", [f"{name}.{a}" for a in allowed], source)
-        out[key] = _check_value(f"{name}.{key}", value, hints[key], source)
-    return out
+    # The model name is the `model` argument of resolve, not a layer setting.
+    allowed = ["kwargs"] if name == "model" and not allow_name else None
+    return check_fields(SECTION_CLASSES[name], table, name, source, allowed)
 
 
 def _check_layer(layer: dict, source: str) -> dict:

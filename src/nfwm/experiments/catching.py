@@ -47,7 +47,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
@@ -59,7 +58,7 @@ from torch import Tensor
 from .. import checkpoint
 from .. import data as datasets
 from ..analysis import metrics
-from ..config import ModelConfig, RunConfig, config_hash, to_dict, to_toml, validate
+from ..config import ModelConfig, RunConfig, config_hash, parse_dataclass, to_dict, to_toml, validate
 from ..io import NfwmError, atomic_savez, atomic_write_json, atomic_write_text
 from ..models import build_model, count_parameters
 from ..models.catch_predictor import CatchPredictor
@@ -211,46 +210,9 @@ class CatchingSettings:
     """Stage 3."""
 
 
-def _parse(cls, table: dict, where: str):
-    """A settings dataclass from a table, every key and type checked (one-line NfwmError)."""
-    if not isinstance(table, dict):
-        raise NfwmError(f"{where} must be a table, got {type(table).__name__} {table!r}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    out = {}
-    for key, value in table.items():
-        if key not in names:
-            raise NfwmError(f"unknown key {where}.{key} (allowed: {', '.join(names)})")
-        hint, full = hints[key], f"{where}.{key}"
-        if dataclasses.is_dataclass(hint):
-            out[key] = _parse(hint, value, full)
-        elif typing.get_origin(hint) is Literal:
-            if value not in typing.get_args(hint):
-                raise NfwmError(f"{full} must be one of {', '.join(map(repr, typing.get_args(hint)))}, got {value!r}")
-            out[key] = value
-        elif hint is bool:
-            if not isinstance(value, bool):
-                raise NfwmError(f"{full} must be true or false, got {value!r}")
-            out[key] = value
-        elif hint is int:
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise NfwmError(f"{full} must be an integer, got {value!r}")
-            out[key] = value
-        elif hint is float:
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise NfwmError(f"{full} must be a finite number, got {value!r}")
-            out[key] = float(value)
-        elif hint is tuple:
-            if not isinstance(value, (list, tuple)) or not value or \
-                    any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in value):
-                raise NfwmError(f"{full} must be a non-empty list of integers >= 1, got {value!r}")
-            out[key] = tuple(value)
-    return cls(**out)
-
-
 def settings(cfg: RunConfig) -> CatchingSettings:
     """The checked settings of a catching run (cfg.extra)."""
-    s = _parse(CatchingSettings, cfg.extra, "extra")
+    s = parse_dataclass(CatchingSettings, cfg.extra, "extra")
     cp, po = s.catch_predictor, s.policy
     checks = [
         ("extra.eval_episodes", s.eval_episodes, 1), ("extra.figure_episodes", s.figure_episodes, 0),
@@ -360,7 +322,7 @@ class ExploratoryController:
         self.mode = (u[:, 0:1] >= edges[None, :-1]).sum(1)  # (B,) an index into MODES
         self.offset = (2 * u[:, 3] - 1) * s.offset_max_m  # (B,) metres
         self.babble = arm.babble(params, batch, steps, generator)  # (B, T, 4)
-        noise = ornstein_uhlenbeck(batch, steps, 4, params.babble_time_constant_steps, generator)  # (B, T, 4)
+        noise = arm.ornstein_uhlenbeck(batch, steps, 4, params.babble_time_constant_steps, generator)  # (B, T, 4)
         self.noise = noise * (u[:, 1] * s.scripted_noise_max)[:, None, None]  # per-episode std
         held = torch.rand(batch, 4, generator=generator)
         held[:, 1::2] = 2 * held[:, 1::2] - 1  # C uniform in [0, 1], R in [-1, 1]
@@ -377,17 +339,6 @@ class ExploratoryController:
         offset = self.scripted(t, frame, shifted)
         choices = torch.stack([self.babble[:, t], scripted, offset, self.held], dim=1)  # (B, 4 modes, 4)
         return choices[torch.arange(len(state)), self.mode]  # (B, 4)
-
-
-def ornstein_uhlenbeck(batch: int, steps: int, dim: int, time_constant_steps: float,
-                       generator: torch.Generator) -> Tensor:
-    """(B, T, dim) unit-variance OU noise with correlation time `time_constant_steps`, stationary from t = 0."""
-    a = math.exp(-1.0 / time_constant_steps)
-    eps = torch.randn(batch, steps, dim, generator=generator)
-    z = [eps[:, 0]]
-    for t in range(1, steps):
-        z.append(a * z[-1] + math.sqrt(1 - a * a) * eps[:, t])  # (B, dim)
-    return torch.stack(z, dim=1)
 
 
 def exploratory_episodes(world: World, n: int, seed: int, n_observed: int, s: CatchPredictorSettings) -> Rollout:

@@ -506,6 +506,19 @@ def soft_catch_log_score(states: Tensor, params: ArmParams) -> Tensor:
 # ----------------------------------------------------------------------------- action sources
 
 
+def ornstein_uhlenbeck(batch: int, steps: int, dim: int, time_constant_steps: float, generator: torch.Generator,
+                       std: float = 1.0) -> Tensor:
+    """(B, T, dim) Ornstein-Uhlenbeck noise of stationary std `std` and correlation time
+    `time_constant_steps`, started from its stationary law. Deterministic given the generator."""
+    a = math.exp(-1.0 / time_constant_steps)
+    noise = torch.randn(batch, steps, dim, generator=generator) * std
+    z = torch.empty(batch, steps, dim)
+    z[:, 0] = noise[:, 0]
+    for t in range(1, steps):
+        z[:, t] = a * z[:, t - 1] + math.sqrt(1 - a * a) * noise[:, t]  # (B, dim)
+    return z
+
+
 def babble(params: ArmParams, batch: int, steps: int, generator: torch.Generator) -> Tensor:
     """Motor babbling, (B, T, 4): each command an Ornstein-Uhlenbeck process.
 
@@ -514,12 +527,7 @@ def babble(params: ArmParams, batch: int, steps: int, generator: torch.Generator
     C = clip((1 + z) / 2, 0, 1). The arm's own second-order dynamics smooth what
     is left of the process's roughness. Deterministic given the generator.
     """
-    a = math.exp(-1.0 / params.babble_time_constant_steps)
-    noise = torch.randn(batch, steps, 4, generator=generator) * params.babble_std
-    z = torch.empty(batch, steps, 4)
-    z[:, 0] = noise[:, 0]
-    for t in range(1, steps):
-        z[:, t] = a * z[:, t - 1] + math.sqrt(1 - a * a) * noise[:, t]  # (B, 4)
+    z = ornstein_uhlenbeck(batch, steps, 4, params.babble_time_constant_steps, generator, params.babble_std)
     actions = z.clamp(-1.0, 1.0)
     actions[..., 0::2] = ((1.0 + z[..., 0::2]) / 2).clamp(0.0, 1.0)
     return actions
