@@ -69,33 +69,7 @@ def test_train_prediction_tiny(tmp_path):
     assert code == 0 and (run / "metrics.json").stat().st_mtime_ns == mtime
 
 
-def test_train_seeds_batched_writes_every_run_as_a_single_run_would(tmp_path):
-    from nfwm.checkpoint import load_model
-
-    runs = tmp_path / "runs"
-    args = ["train", "--experiment", "prediction", "--world", "ballistic", "--model", "neural_field",
-            "--seeds", "0,1", "--runs", str(runs), *TINY_PREDICTION]
-    code, out, err = nfwm(*args, env=str(tmp_path / "cache"))
-    assert code == 0, err
-    cell = runs / "prediction" / "ballistic" / "neural_field"
-    for seed in (0, 1):
-        run = cell / f"seed{seed}"
-        metrics = json.loads((run / "metrics.json").read_text())
-        assert metrics["seed"] == seed and metrics["train"]["batched_seeds"] == [0, 1]
-        assert len(metrics["mse_per_blind_step"]) == 7 and (run / "rollouts.npz").exists()
-        assert load_model(run / "world_model").channels == 16
-        assert f"finished {run}" in out
-    assert (cell / "batched-seeds-0-1" / "batch_checkpoint.pt").exists()
-    # Two seeds train two different fields.
-    a, b = (json.loads((cell / f"seed{k}" / "metrics.json").read_text())["blind_mse"] for k in (0, 1))
-    assert a != b
-
-
 @pytest.mark.parametrize("args, needle", [
-    (["--seeds", "0,0"], "--seeds"),
-    (["--seeds", "1"], "--seeds"),
-    (["--experiment", "catching", "--seeds", "0,1"], "cannot batch seeds"),
-    (["--model", "vae_lstm", "--seeds", "0,1"], "cannot batch the seeds of vae_lstm"),
     (["--set", "train.lrr=1"], "train.lrr"),
     (["--set", "train.lr=fast"], "train.lr"),
     (["--set", "train.steps=-5"], "train.steps"),

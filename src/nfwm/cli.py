@@ -72,37 +72,22 @@ def cmd_train(args) -> int:
             signal.signal(sig, handler)
 
 
-def _seed_list(text: str) -> list[int]:
-    try:
-        seeds = [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        seeds = []
-    if len(seeds) < 2 or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise NfwmError(f"--seeds {text!r} must be two or more distinct seeds >= 0 separated by commas, e.g. 0,1,2")
-    return seeds
-
-
 def _train(args) -> int:
     from .config import resolve
-    from .experiments import run_experiment, run_experiment_seeds
+    from .experiments import run_experiment
     from .training import TrainingInterrupted
 
     world = args.world or ("arm" if args.experiment == "catching" else "ballistic")
     overrides = list(args.set)
     if args.device:
         overrides.append(f"train.device={args.device}")
-    seeds = _seed_list(args.seeds) if args.seeds is not None else [args.seed]
-    cfgs = [resolve(args.preset, args.experiment, world, args.model, seed, overrides) for seed in seeds]
+    cfg = resolve(args.preset, args.experiment, world, args.model, args.seed, overrides)
     try:
-        if args.seeds is None:
-            run_dirs = [run_experiment(cfgs[0], args.runs, progress=not args.no_progress)]
-        else:
-            run_dirs = run_experiment_seeds(cfgs, args.runs, progress=not args.no_progress)
+        run_dir = run_experiment(cfg, args.runs, progress=not args.no_progress)
     except TrainingInterrupted as exc:
         print(f"nfwm: {exc}", file=sys.stderr)
         return exc.exit_code
-    for run_dir in run_dirs:
-        print(f"finished {run_dir} (metrics in {run_dir / 'metrics.json'})")
+    print(f"finished {run_dir} (metrics in {run_dir / 'metrics.json'})")
     return 0
 
 
@@ -129,11 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="prediction: ballistic or puck (default ballistic); catching: arm")
     p.add_argument("--model", default="neural_field",
                    help="neural_field, vae_lstm, conv_lstm (catching also: physics)")
-    seed = p.add_mutually_exclusive_group()
-    seed.add_argument("--seed", type=int, default=0)
-    seed.add_argument("--seeds", default=None, metavar="K1,K2,...",
-                      help="train these seeds together as one batched model (prediction only), each seed "
-                           "in its own run directory, e.g. --seeds 0,1,2")
+    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", default="quick", help="quick, paper, or the path of a TOML preset")
     p.add_argument("--runs", default="runs", help="root directory of the run directories")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

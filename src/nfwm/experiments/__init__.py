@@ -7,11 +7,6 @@
 A run directory is `runs/<experiment>/<world>/<model>/seed<k>/`. A run is finished when its
 `metrics.json` exists: it is written last, atomically, so its presence means every other
 file of the run is complete.
-
-Seeds batched: `run_experiment_seeds` runs several seeds of one prediction cell with their
-training batched as one model (`nfwm.batched.fit_seeds`); each seed still gets its own run
-directory, as `run_experiment` writes it, and the batch's checkpoint lives in
-`runs/<experiment>/<world>/<model>/batched-seeds-<k1>-<k2>.../`.
 """
 
 from __future__ import annotations
@@ -59,47 +54,3 @@ def run_experiment(cfg, runs_dir: str | Path, progress: bool = True) -> Path:
         importlib.import_module(EXPERIMENTS[cfg.experiment]).run(cfg, run_dir, progress=progress)
     return run_dir
 
-
-BATCHED_EXPERIMENTS = ("prediction",)
-"""The experiments whose seeds `run_experiment_seeds` can batch (one training stage per run)."""
-BATCHED_MODELS = ("neural_field",)
-"""The models whose seeds it can batch: those `nfwm.batched.fit_seeds` is written and tested for."""
-
-
-def batch_dir_for(runs_dir: str | Path, experiment: str, world: str, model: str, seeds) -> Path:
-    return Path(runs_dir) / experiment / world / model / ("batched-seeds-" + "-".join(str(s) for s in seeds))
-
-
-def run_experiment_seeds(cfgs, runs_dir: str | Path, progress: bool = True) -> list[Path]:
-    """Run (or resume) the unfinished runs of `cfgs`, seeds of one cell, training them as one batch.
-
-    The configs must differ only in their seed. A single unfinished seed is simply
-    `run_experiment`. Returns every run's directory, in the order of cfgs.
-    """
-    from ..io import NfwmError
-
-    if not cfgs:
-        raise NfwmError("run_experiment_seeds needs at least one config")
-    first = cfgs[0]
-    cell = (first.experiment, first.world, first.model.name)
-    for cfg in cfgs:
-        check_buildable(cfg)
-        if (cfg.experiment, cfg.world, cfg.model.name) != cell:
-            raise NfwmError(f"seeds batched together must be of one experiment, world and model: "
-                            f"{'/'.join(cell)} and {cfg.experiment}/{cfg.world}/{cfg.model.name}")
-    if first.experiment not in BATCHED_EXPERIMENTS:
-        raise NfwmError(f"the {first.experiment} experiment cannot batch seeds (only "
-                        f"{', '.join(BATCHED_EXPERIMENTS)}): train its seeds one at a time")
-    if first.model.name not in BATCHED_MODELS:
-        raise NfwmError(f"cannot batch the seeds of {first.model.name} (only {', '.join(BATCHED_MODELS)}): "
-                        f"train its seeds one at a time")
-    dirs = [run_dir_for(runs_dir, cfg.experiment, cfg.world, cfg.model.name, cfg.seed) for cfg in cfgs]
-    todo = [(cfg, d) for cfg, d in zip(cfgs, dirs) if not is_finished(d)]
-    if len(todo) == 1:
-        run_experiment(todo[0][0], runs_dir, progress=progress)
-    elif todo:
-        seeds = [cfg.seed for cfg, _ in todo]
-        batch_dir = batch_dir_for(runs_dir, *cell, seeds)
-        importlib.import_module(EXPERIMENTS[first.experiment]).run_seeds(
-            [cfg for cfg, _ in todo], [d for _, d in todo], batch_dir, progress=progress)
-    return dirs

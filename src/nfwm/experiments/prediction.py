@@ -112,40 +112,6 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     return _finish(cfg, run_dir, model, test, train_logs, t_data, time.perf_counter() - t1, device)
 
 
-def run_seeds(cfgs: list[RunConfig], run_dirs: list[str | Path], batch_dir: str | Path,
-              progress: bool = True, impl: str = "vmap") -> list[dict]:
-    """`run` for K seeds of one neural field, their training batched as one model (`nfwm.batched`).
-
-    Each run directory ends as `run` leaves it (its world_model/ a finished fit run), and
-    batch_dir holds the batched checkpoint a rerun resumes from. The configs must differ only
-    in their seed. A seed's data and training time are its share of the batch's (elapsed / K).
-    """
-    from ..batched import fit_seeds
-
-    run_dirs = [Path(d) for d in run_dirs]
-    devices = [_start(cfg, d) for cfg, d in zip(cfgs, run_dirs)]
-    cfg, device = cfgs[0], devices[0]
-    t0 = time.perf_counter()
-    trains = []
-    for c in cfgs:
-        world, train = datasets.dataset(c.world, c.data.n_train, c.data.seq_len, c.seed, c.data.world)
-        trains.append(train)
-    # The test set is one for every seed (data.TEST_SEED): generated once.
-    _, test = datasets.dataset(cfg.world, cfg.data.n_test, cfg.data.seq_len, datasets.TEST_SEED, cfg.data.world)
-    t_data = (time.perf_counter() - t0) / len(cfgs)
-    models = [_model(c, world, device) for c in cfgs]
-    eval_fn = _probe_eval(test, cfg.data.n_observed, device)
-    t1 = time.perf_counter()
-    logs = fit_seeds(cfgs, models, trains, run_dirs=[d / "world_model" for d in run_dirs], batch_dir=batch_dir,
-                     eval_fns=[eval_fn] * len(cfgs), impl=impl, progress=progress)
-    t_train = (time.perf_counter() - t1) / len(cfgs)
-    out = []
-    for c, d, model, log in zip(cfgs, run_dirs, models, logs):
-        log = {k: v for k, v in log.items() if k not in ("history", "seed")}  # the curve is in metrics.jsonl
-        out.append(_finish(c, d, model, test, log, t_data, t_train, device))
-    return out
-
-
 def _finish(cfg: RunConfig, run_dir: Path, model, test, train_logs: dict, t_data: float, t_train: float,
             device) -> dict:
     """Evaluate the trained model on the test set; write rollouts.npz, then metrics.json."""
