@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from nfwm.experiments import body_schema
+from nfwm.analysis import body_schema
 from nfwm.io import NfwmError, atomic_savez, atomic_write_json
 
 from test_report import ARM_LOSS, N_OBS, SELECTIVITY, T, arm_rollouts, build_runs, run_dir

@@ -32,6 +32,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from ..io import NfwmError, atomic_write, read_jsonl
+from . import body_schema
 from .macros import MOTOR_CHANNELS
 from .runs import LABELS, ROLLOUTS_FILE, lookup, npz_has, read_metrics, runs_of
 
@@ -297,8 +298,6 @@ def fig_body_schema(runs_dir, out_dir, notes: Optional[list] = None, maps: Optio
     maps: `body_schema.analyse(runs_dir)["figure"]` when the caller has it (computed otherwise).
     """
     if maps is None:
-        from ..experiments import body_schema
-
         maps = body_schema.analyse(runs_dir)["figure"]
     if maps is None:
         raise MissingRuns("fig6_body_schema: no finished neural-field catching run with motor channels in rollouts.npz")

@@ -31,7 +31,7 @@ import numpy as np
 from .. import __version__
 from ..io import NfwmError, atomic_write_json, atomic_write_text
 from ..runs import run_key
-from . import macros, metrics, stats
+from . import body_schema, macros, metrics, stats
 from .macros import MACRO_SPECS, MOTOR_CHANNELS
 from .runs import LABELS, Run, find_runs, finished_runs, load_finished, lookup, per_seed, read_json  # noqa: F401 (re-exported)
 
@@ -164,8 +164,6 @@ def analyse(runs_dir: str | Path, n_boot: int = N_BOOT, seeds: Optional[list[int
     directory, finished or not). Returns {"results", "beyond_paper", "per_seed", "findings",
     "runs", "missing", "body_schema_seeds", "figure6"}.
     """
-    from ..experiments import body_schema
-
     runs_dir = Path(runs_dir)
     if not runs_dir.is_dir():
         raise NfwmError(f"runs directory {runs_dir} does not exist")

@@ -25,32 +25,26 @@ under `body_schema`, plus `seeds` (per seed) and `figure` (the maps of Fig. 6).
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
-from ..analysis import metrics, stats
-from ..analysis.macros import MOTOR_CHANNELS
 from ..io import NfwmError
+from ..runs import METRICS_FILE
+from . import metrics, stats
+from .macros import MOTOR_CHANNELS
+from .runs import ROLLOUTS_FILE, finished_runs, group_dir
 
-ROLLOUTS = "rollouts.npz"
 MODEL = "neural_field"
-# Keys of a catching run's rollouts.npz this analysis reads (written by experiments/catching.py).
+# Keys of a catching run's rollouts.npz this analysis reads (written by nfwm.experiments.catching).
 REQUIRED = ("preds", "motor_channels", "masks", "frames", "n_observed")
 ARM, BALL = 0, 1  # order of the arm world's object masks (ArmWorld.object_names)
 
 
 def seed_dirs(runs_dir: str | Path, model: str = MODEL) -> dict[int, Path]:
     """{seed: run directory} of the finished catching runs of `model` (metrics.json present)."""
-    root = Path(runs_dir) / "catching" / "arm" / model
-    out = {}
-    for d in sorted(root.glob("seed*")) if root.is_dir() else []:
-        m = re.fullmatch(r"seed(\d+)", d.name)
-        if m and (d / "metrics.json").exists():
-            out[int(m.group(1))] = d
-    return dict(sorted(out.items()))
+    return dict(sorted(finished_runs(runs_dir).get(("catching", "arm", model), {}).items()))
 
 
 def load_rollouts(run_dir: str | Path, steps: str = "all") -> dict:
@@ -60,7 +54,7 @@ def load_rollouts(run_dir: str | Path, steps: str = "all") -> dict:
     the true frame each prediction targets, and seq, step (N,) the sequence and the index t
     of preds[:, t] of each row, N = sequences x steps kept. steps: "all" or "blind".
     """
-    path = Path(run_dir) / ROLLOUTS
+    path = Path(run_dir) / ROLLOUTS_FILE
     if steps not in ("all", "blind"):
         raise NfwmError(f"steps must be 'all' or 'blind', got {steps!r}")
     if not path.exists():
@@ -126,7 +120,7 @@ def figure_maps(r: dict) -> dict:
 
 def world_model_loss(run_dir: Path) -> Optional[float]:
     """The arm world model's held-out blind MSE from metrics.json, or None if the run lacks it."""
-    m = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
+    m = json.loads((run_dir / METRICS_FILE).read_text(encoding="utf-8"))
     v = (m.get("world_model") or {}).get("test_blind_mse")
     return None if v is None else float(v)
 
@@ -144,7 +138,7 @@ def analyse(runs_dir: str | Path, steps: str = "all", model: str = MODEL) -> dic
     per_seed, missing, loaded = {}, [], {}
     dirs = seed_dirs(runs_dir, model)
     if not dirs:
-        missing.append(f"no finished run in {Path(runs_dir) / 'catching' / 'arm' / model}")
+        missing.append(f"no finished run in {group_dir(runs_dir, 'catching', 'arm', model)}")
     for seed, d in dirs.items():
         try:
             r = load_rollouts(d, steps)
