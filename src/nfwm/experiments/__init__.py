@@ -4,9 +4,9 @@
     catching     Experiment 2: catching policy learned inside a frozen world model (catching.py)
     body_schema  Experiment 3: an analysis of the catching runs' arm world models (body_schema.py)
 
-A run directory is `runs/<experiment>/<world>/<model>/seed<k>/`. A run is finished when its
-`metrics.json` exists: it is written last, atomically, so its presence means every other
-file of the run is complete.
+A run directory is `runs/<experiment>/<world>/<model>/seed<k>/` (`nfwm.runs` owns the layout).
+A run is finished when its `metrics.json` exists: it is written last, atomically, so its
+presence means every other file of the run is complete.
 """
 
 from __future__ import annotations
@@ -14,15 +14,17 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
+from ..runs import METRICS_FILE, run_dir_for
+
 EXPERIMENTS = {"prediction": "nfwm.experiments.prediction", "catching": "nfwm.experiments.catching"}
-DONE_FILE = "metrics.json"
+DONE_FILE = METRICS_FILE
+"""The file whose presence marks a run finished (`nfwm.runs.METRICS_FILE`)."""
 
-
-def run_dir_for(runs_dir: str | Path, experiment: str, world: str, model: str, seed: int) -> Path:
-    return Path(runs_dir) / experiment / world / model / f"seed{seed}"
+__all__ = ["DONE_FILE", "EXPERIMENTS", "check_buildable", "is_finished", "run_dir_for", "run_experiment"]
 
 
 def is_finished(run_dir: str | Path) -> bool:
+    """Whether the run in run_dir is finished: its metrics.json, written last, exists."""
     return (Path(run_dir) / DONE_FILE).exists()
 
 
