@@ -19,6 +19,8 @@ from nfwm import checkpoint
 from nfwm.config import resolve
 from nfwm.data import EVAL_EPISODES_SEED
 from nfwm.experiments import catching
+from nfwm.experiments.catching import diagnostics, stages
+from nfwm.experiments.catching import predictor as predictor_stage
 from nfwm.io import NfwmError, read_jsonl
 from nfwm.models import build_model
 from nfwm.models.catch_predictor import CatchPredictor
@@ -82,7 +84,7 @@ def test_policy_training_never_updates_the_world_model_or_the_catch_predictor(tm
     cfg = tiny_config("neural_field")
     scfg = catching.stage_config(cfg, "policy", dict(policy.hparams), steps=3, batch_size=2, lr=1e-2, grad_clip=1.0, n_train=4,
                                  seq_len=N_OBS + 1, eval_every=0, extra={}, upstream="x")
-    catching.fit(trainer, scfg, tmp_path / "policy", starts, progress=False)
+    stages.fit(trainer, scfg, tmp_path / "policy", starts, progress=False)
 
     in_optimiser = {id(p) for opt in optimisers for g in opt.param_groups for p in g["params"]}
     assert in_optimiser == {id(p) for p in policy.parameters()}
@@ -389,8 +391,8 @@ def test_killed_after_stage_one_resumes_at_stage_two(tmp_path, cache, monkeypatc
     wm_bytes, wm_lines = (wm / "checkpoint.pt").read_bytes(), (wm / "metrics.jsonl").read_text()
 
     fitted = []
-    real_fit = catching.fit
-    monkeypatch.setattr(catching, "fit", lambda model, scfg, stage_dir, *a, **k: fitted.append(Path(stage_dir).name)
+    real_fit = stages.fit
+    monkeypatch.setattr(stages, "fit", lambda model, scfg, stage_dir, *a, **k: fitted.append(Path(stage_dir).name)
                         or real_fit(model, scfg, stage_dir, *a, **k))
     catching.run(cfg, run_dir, progress=False)
     assert fitted == ["catch_predictor", "policy"]  # stage 1 was not trained again
@@ -640,13 +642,13 @@ def test_a_catch_predictor_under_min_auc_is_trained_again_and_the_best_kept(tmp_
     # The held-out AUC of each trained predictor, in training order (the tiny episodes hold too
     # few catches for a real one): 0.5 and 0.6 are under min_auc, 0.9 is not.
     scripted = iter([0.5, 0.5, 0.6, 0.6, 0.9, 0.9])
-    real = catching.catch_accuracy
+    real = predictor_stage.catch_accuracy
 
     def fake(*args, **kwargs):
         out = real(*args, **kwargs)
         return {**out, "final_auc": next(scripted, 0.9)}
 
-    monkeypatch.setattr(catching, "catch_accuracy", fake)
+    monkeypatch.setattr(predictor_stage, "catch_accuracy", fake)
     cfg = tiny_config("physics_predictor", ["extra.catch_predictor.retries=3", "extra.catch_predictor.min_auc=0.75",
                                             "extra.catch_predictor.max_probe_ratio=1e9", "extra.catch_predictor.steps=1"])
     out = catching.run(cfg, tmp_path / "run", progress=False)
@@ -663,12 +665,12 @@ def test_a_catch_predictor_that_scores_the_motion_not_the_ball_is_trained_again(
     # The held-out ball probe of each trained predictor, in order: the first scores the motion
     # with the ball removed as highly as with it (ratio 1), the second does not.
     ratios = iter([1.0, 0.01])
-    real = catching.ball_probe
+    real = diagnostics.ball_probe
 
     def fake(*args, **kwargs):
         return {**real(*args, **kwargs), "final_prob_ratio": next(ratios, 0.01)}
 
-    monkeypatch.setattr(catching, "ball_probe", fake)
+    monkeypatch.setattr(diagnostics, "ball_probe", fake)
     cfg = tiny_config("physics_predictor", ["extra.catch_predictor.retries=2", "extra.catch_predictor.min_auc=0",
                                             "extra.catch_predictor.max_probe_ratio=0.1",
                                             "extra.catch_predictor.steps=1"])

@@ -1,0 +1,112 @@
+"""The standing diagnostics of a catching run (docs/catching.md) and its rollouts.npz arrays."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ...models.catch_predictor import CatchPredictor
+from ...worlds import Rollout, World
+from .data import EVAL_BATCH, views_of, without_ball
+from .settings import CatchingSettings
+
+
+def blind_mse(world_model, rollout: Rollout, n_observed: int, device) -> float:
+    """The frozen world model's MSE over the blind steps while it replays the rollout."""
+    blind = views_of(world_model, rollout, n_observed, device)[:, n_observed:]  # (N, T - n_obs, 1, H, W)
+    return float(((blind - rollout.frames[:, n_observed:]) ** 2).mean())
+
+@torch.no_grad()
+def ball_probe(predictor: CatchPredictor, world: World, world_model, episodes: Rollout, n_observed: int,
+               device) -> dict:
+    """What the frozen predictor says of the same arm motion with and without the ball.
+
+    The episodes' commands are replayed with the ball removed; the world model (or nothing,
+    for a predictor of real frames) turns both versions into the views the predictor reads.
+    A predictor fit to train a policy scores the ball-removed motion near 0 (no catch is
+    possible); one that scores it like the real motion has learned the style of motion, not
+    the catch, and a policy trained on it need not go near the ball."""
+    removed = without_ball(world, episodes.to("cpu"))
+    out = {}
+    for key, rollout in (("with_ball", episodes), ("without_ball", removed)):
+        views = views_of(world_model, rollout, n_observed, device)
+        prob = torch.cat([torch.sigmoid(predictor(views[i:i + EVAL_BATCH].to(device))).cpu()
+                          for i in range(0, len(views), EVAL_BATCH)])  # (N, T)
+        out[f"final_prob_{key}"] = float(prob[:, -1].mean())
+        out[f"value_{key}"] = float(prob.mean())
+    out["final_prob_ratio"] = out["final_prob_without_ball"] / max(out["final_prob_with_ball"], 1e-12)
+    return out
+
+def action_diversity(motors: Tensor, n_observed: int) -> float:
+    """Std across episodes of the commands (N, T, 4), over the steps a controller drives, averaged over steps
+    and commands: near 0 when one stereotyped motion serves every ball."""
+    return float(motors[:, n_observed - 1:-1].std(dim=0).mean())
+
+def policy_diagnostics(world: World, world_model, predictor, deployed: Rollout, babbling: Rollout, n_observed: int,
+                       device, babbling_blind_mse: Optional[float] = None) -> dict:
+    """The standing diagnostics of a catching run, on its deployed episodes (docs/catching.md);
+    `babbling_blind_mse` is the world model's blind MSE on `babbling` where it is already known."""
+    out = {"action_diversity": {"policy": action_diversity(deployed.motors, n_observed),
+                                "babbling": action_diversity(babbling.motors, n_observed)},
+           "ball_probe": None, "world_model_error": None}
+    if predictor is not None:
+        out["ball_probe"] = ball_probe(predictor, world, world_model, deployed, n_observed, device)
+    if world_model is not None:
+        if babbling_blind_mse is None:
+            babbling_blind_mse = blind_mse(world_model, babbling, n_observed, device)
+        out["world_model_error"] = {"policy_episodes_blind_mse": blind_mse(world_model, deployed, n_observed, device),
+                                    "babbling_blind_mse": babbling_blind_mse}
+        out["world_model_error"]["ratio"] = (out["world_model_error"]["policy_episodes_blind_mse"]
+                                             / out["world_model_error"]["babbling_blind_mse"])
+    return out
+
+
+def imagined_vs_real(curve: dict) -> dict:
+    """What the frozen simulator and scorer expected of the policy beside its real catch rate, per evaluation."""
+    return {"step": curve["eval_step"], "imagined_catch_prob": curve["imagined_catch_prob"],
+            "real_catch_rate": curve["real_catch_rate"],
+            "final_gap": (curve["imagined_catch_prob"][-1] - curve["real_catch_rate"][-1]
+                          if curve["imagined_catch_prob"][-1] is not None else None)}
+
+
+@torch.no_grad()
+def _predict_with_states(world_model, test: Rollout, n_obs: int, device):
+    """Blind predictions (N, T-1, 1, H, W) of the held-out babbling set, and for the neural field
+    its first 4 (motor-gated) channels (N, T-1, 4, H, W), else None."""
+    preds, states = [], []
+    field = getattr(world_model, "name", "") == "neural_field"
+    for i in range(0, len(test.frames), EVAL_BATCH):
+        out = world_model.rollout(test.frames[i:i + EVAL_BATCH].to(device), test.motors[i:i + EVAL_BATCH].to(device),
+                                  n_obs, return_states=field)
+        p, st = out if field else (out, None)
+        preds.append(p.cpu())
+        if field:
+            states.append(st[:, :, :world_model.motor_dim].cpu())
+    return torch.cat(preds), (torch.cat(states) if field else None)
+
+def rollout_arrays(test: Rollout, world_model, n_obs: int, s: CatchingSettings, deployed: Rollout, device) -> dict:
+    k, e = min(s.analysis_sequences, len(test.frames)), s.figure_episodes
+    out = {
+        "n_observed": np.int64(n_obs),
+        # Held-out babbling sequences: preds[:, t] and motor_channels[:, t] predict frames[:, t + 1].
+        "frames": test.frames[:k, :, 0].numpy(),  # (k, T, H, W)
+        "motors": test.motors[:k].numpy(),  # (k, T, 4) shoulder C, shoulder R, elbow C, elbow R
+        "masks": test.masks[:k].numpy(),  # (k, T, 2, H, W) bool: arm, ball
+        "positions": test.positions[:k].numpy(),  # (k, T, 2, 2) pixel (x, y) of hand, ball
+        # The deployed policy on the first evaluation episodes, and every episode's outcome.
+        "deploy_frames": deployed.frames[:e, :, 0].numpy(),  # (e, T, H, W)
+        "deploy_positions": deployed.positions[:e].numpy(),  # (e, T, 2, 2) pixel (x, y) of hand, ball
+        "deploy_actions": deployed.motors[:e].numpy(),  # (e, T, 4)
+        "deploy_caught": deployed.caught[:e].numpy(),  # (e, T) bool, caught by t
+        "deploy_caught_all": deployed.caught[:, -1].numpy(),  # (eval_episodes,) bool
+        "eval_start_states": deployed.states[:, 0].numpy(),  # (eval_episodes, S)
+    }
+    if world_model is not None and k > 0:
+        preds, channels = _predict_with_states(world_model, test[:k], n_obs, device)
+        out["preds"] = preds[:, :, 0].numpy()  # (k, T-1, H, W) blind after n_observed
+        if channels is not None:
+            out["motor_channels"] = channels.numpy()  # (k, T-1, 4, H, W) the motor-gated field maps
+    return out

@@ -1,0 +1,129 @@
+"""Stage 3: the policy, trained inside the frozen simulator and scored by the frozen scorer, from
+`policy.restarts` initialisations; then its deployment in the real simulator."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import torch
+
+from ...config import RunConfig, config_hash
+from ...io import read_jsonl
+from ...models import count_parameters
+from ...models.policy import Policy, PolicyController, PolicyTrainer
+from ...training import derive_seed
+from ...worlds import arm
+from .data import EVAL_BATCH, EpisodeStarts, catch_rate, deploy, episode_starts, hold_command, starts_of
+from .settings import PolicySettings
+from .stages import final_loss, run_stage, stage_config
+
+
+def policy_kwargs(ps: PolicySettings) -> dict:
+    kwargs = dict(channels=list(ps.channels), feature_dim=ps.feature_dim, hidden_dim=ps.hidden_dim)
+    if ps.frame_skip:
+        kwargs["frame_skip"] = True
+    if ps.negative_slope > 0:
+        kwargs["negative_slope"] = ps.negative_slope
+    return kwargs
+
+
+def policy_config(cfg: RunConfig, ps: PolicySettings, scorer: str, episode_steps: int,
+                  upstream: RunConfig) -> RunConfig:
+    """Stage 3's config: the policy's own model, starts, steps, batch, lr and clip, built on `upstream`
+    (the catch predictor's stage, or the world model's where nothing else scores)."""
+    return stage_config(cfg, "policy", policy_kwargs(ps), steps=ps.steps, batch_size=ps.batch_size, lr=ps.lr,
+                        grad_clip=ps.grad_clip, n_train=ps.n_starts, seq_len=cfg.data.n_observed + 1,
+                        eval_every=ps.eval_every,
+                        extra={"policy": dataclasses.asdict(ps), "scorer": scorer, "episode_steps": episode_steps},
+                        upstream=config_hash(upstream))
+
+
+@torch.no_grad()
+def imagined_catch_prob(trainer: PolicyTrainer, starts: "EpisodeStarts", n_observed: int, device) -> float:
+    """Mean over imagined episodes from `starts` of what the frozen scorer expects at the end: the
+    predicted P(caught by the last step), or the soft catch score for the "soft_catch" scorer."""
+    total = 0.0
+    for i in range(0, len(starts.frames), EVAL_BATCH):
+        out = trainer.rollout(starts.frames[i:i + EVAL_BATCH].to(device), starts.states[i:i + EVAL_BATCH].to(device),
+                              n_observed)
+        if trainer.scorer == "soft_catch":
+            final = trainer.soft_catch_fn(out["states"])  # (b,)
+        else:
+            final = torch.sigmoid(trainer.catch_predictor(out["views"])[:, -1])  # (b,)
+        total += float(final.float().sum())
+    return total / len(starts.frames)
+
+def policy_stage(cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, scorer, starts, run_dir: Path,
+                  device, progress):
+    """Stage 3: `policy.restarts` policies from different initialisations, each in its own stage
+    directory (policy/, policy_restart1/, ...), and the one whose imagined catch probability on
+    held-out training-distribution starts is highest, judged by the frozen simulator and scorer
+    alone (never by a real outcome). Returns (its trainer, its directory, a summary per restart)."""
+    n_obs, T, hold = cfg.data.n_observed, world.params.episode_steps, hold_command(world.params)
+    start_views = starts_of(world, starts, n_obs)
+    select = episode_starts(world, ps.selection_starts, derive_seed(cfg.seed, "policy_select"), n_obs)
+
+    def real_rate(m: PolicyTrainer) -> dict:
+        # The real rate and, from the same starts, what the frozen simulator and scorer expect:
+        # their gap over training is the policy exploiting its simulator (never used to stop).
+        m.eval()
+        controller = PolicyController(m.policy, hold.to(device), n_obs)
+        return {"real_catch_rate": catch_rate(deploy(world, controller, starts)),
+                "imagined_catch_prob": imagined_catch_prob(m, start_views, n_obs, device)}
+
+    best, summaries = None, []
+    for r in range(ps.restarts):
+        tags = ("policy", "init") if r == 0 else ("policy", "init", f"restart{r}")
+        torch.manual_seed(derive_seed(cfg.seed, *tags))
+        policy = Policy(world.frame_shape, **policy_kwargs(ps)).to(device)
+        trainer = PolicyTrainer(policy, simulator, hold, T, catch_predictor=predictor, scorer=scorer,
+                                soft_catch_fn=world.soft_catch_score, segment_steps=ps.segment_steps,
+                                action_reg=ps.action_reg, objective=ps.objective,
+                                smoothness_reg=ps.smoothness_reg,
+                                soft_catch_log_fn=world.soft_catch_log_score).to(device)
+        rcfg = po_cfg if r == 0 else dataclasses.replace(po_cfg, extra={**po_cfg.extra, "restart": r})
+        stage_dir = run_dir / ("policy" if r == 0 else f"policy_restart{r}")
+        initial = real_rate(trainer)  # the untrained policy (fit's curve starts after step 1)
+        log = run_stage(trainer, rcfg, stage_dir,
+                        lambda: episode_starts(world, ps.n_starts, derive_seed(cfg.seed, "policy_starts"), n_obs),
+                        device, real_rate, progress)
+        trainer.eval()
+        value = imagined_catch_prob(trainer, select, n_obs, device)
+        summaries.append({"dir": stage_dir.name, "selection_value": value, "initial": initial, "train": log})
+        if best is None or value > summaries[best[0]]["selection_value"]:
+            best = (r, trainer, stage_dir)
+    r, trainer, stage_dir = best
+    trainer.restart = r
+    return trainer, stage_dir, summaries
+
+
+@torch.no_grad()
+def deploy_policy(world, trainer: PolicyTrainer, starts, n_observed: int, device):
+    """The trained policy, and the scripted catch controller for reference, in the real simulator from
+    `starts`, without fine-tuning: their rollouts on the CPU."""
+    trainer.eval()
+    hold = hold_command(world.params)
+    deployed = deploy(world, PolicyController(trainer.policy, hold.to(device), n_observed), starts).to("cpu")
+    scripted = deploy(world, arm.scripted_catch_controller(world.params), starts).to("cpu")
+    return deployed, scripted
+
+
+def policy_summary(trainer: PolicyTrainer, policy_dir: Path, restarts: list, scorer: str) -> dict:
+    """The policy's entry of metrics.json: the chosen restart's training and curve, and every restart's summary."""
+    log = restarts[trainer.restart]["train"]
+    curve = policy_curve(policy_dir, restarts[trainer.restart]["initial"])
+    return {"n_params": count_parameters(trainer.policy), "scorer": scorer, "final_loss": final_loss(log),
+            "final_catch_value": curve["catch_value"][-1] if curve["catch_value"] else None,
+            "curve": curve, "train": log, "chosen_restart": trainer.restart,
+            "restarts": [{k: v for k, v in r.items() if k != "train"} for r in restarts]}
+
+
+def policy_curve(policy_dir: Path, initial: dict) -> dict:
+    """The Figure 4 curve from policy/metrics.jsonl: catch_value per logged step; per evaluation the
+    real catch rate and the imagined probability of a catch from the same starts."""
+    rows = read_jsonl(policy_dir / "metrics.jsonl")
+    evals = [(0, initial)] + [(r["step"], r["eval"]) for r in rows if "eval" in r]
+    return {"step": [r["step"] for r in rows], "catch_value": [r.get("catch_value") for r in rows],
+            "eval_step": [e[0] for e in evals], "real_catch_rate": [e[1]["real_catch_rate"] for e in evals],
+            "imagined_catch_prob": [e[1].get("imagined_catch_prob") for e in evals]}
