@@ -71,7 +71,7 @@ import torch
 from torch import Tensor
 
 from . import render
-from .base import World, check, check_nonnegative, check_positive
+from .base import World, check, check_nonnegative, check_positive, check_positive_int
 
 # Indices into the (B, 9) state vector.
 THETA1, THETA2, OMEGA1, OMEGA2, BALL_X, BALL_Y, BALL_VX, BALL_VY, CAUGHT = range(9)
@@ -173,9 +173,7 @@ class ArmParams:
     """Stationary std of the babbling process before it is clipped into the command ranges."""
 
     def __post_init__(self):
-        for name in ("height", "width", "episode_steps", "substeps"):
-            v = getattr(self, name)
-            check(isinstance(v, int) and v > 0, name, v, "an integer > 0")
+        check_positive_int(self, "height", "width", "episode_steps", "substeps")
         check(self.integrator in INTEGRATORS, "integrator", self.integrator, f"one of {INTEGRATORS}")
         for name in _JOINT_FIELDS:
             v = getattr(self, name)

@@ -36,7 +36,7 @@ import torch
 from torch import Tensor
 
 from . import render
-from .base import World, check, check_nonnegative, check_positive
+from .base import PointWorld, PureFunctions, check, check_nonnegative, check_positive, check_positive_int
 
 
 @dataclass(frozen=True)
@@ -65,9 +65,7 @@ class BallisticParams:
     """A pixel belongs to the ball's mask where the ball's layer exceeds this."""
 
     def __post_init__(self):
-        for name in ("height", "width", "episode_steps"):
-            v = getattr(self, name)
-            check(isinstance(v, int) and v > 0, name, v, "an integer > 0")
+        check_positive_int(self, "height", "width", "episode_steps")
         check_positive(self, "dt_steps", "ball_sigma_px", "mask_threshold")
         check_nonnegative(self, "gravity_px_per_step2", "max_speed_x_px_per_step", "margin_px")
         check(self.min_speed_y_px_per_step <= self.max_speed_y_px_per_step, "min_speed_y_px_per_step",
@@ -127,21 +125,8 @@ def layers(state: Tensor, params: BallisticParams) -> Tensor:
     return render.points(state[:, None, 0:2], params.ball_sigma_px, params.height, params.width)
 
 
-class BallisticWorld(World):
+class BallisticWorld(PointWorld):
     name = "ballistic"
     object_names = ("ball",)
-    action_dim = 0
-    state_dim = 4
     Params = BallisticParams
-
-    def initial_state(self, batch, generator):
-        return initial_state(self.params, batch, generator)
-
-    def step(self, state, action=None):
-        return step(state, action, self.params)
-
-    def layers(self, state):
-        return layers(state, self.params)
-
-    def positions(self, state):
-        return state[:, None, 0:2]
+    functions = PureFunctions(initial_state, step, layers)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, fields
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import torch
 from torch import Tensor
@@ -32,6 +32,12 @@ class ParamError(ValueError):
 def check(condition: bool, name: str, value, allowed: str) -> None:
     if not condition:
         raise ParamError(f"world parameter {name}={value!r} is invalid: must be {allowed}")
+
+
+def check_positive_int(params, *names: str) -> None:
+    for name in names:
+        value = getattr(params, name)
+        check(isinstance(value, int) and value > 0, name, value, "an integer > 0")
 
 
 def check_positive(params, *names: str) -> None:
@@ -162,3 +168,32 @@ class World:
             motors=motors,
             caught=None if caught is None else caught.reshape(B, T),
         )
+
+
+class PureFunctions(NamedTuple):
+    """A world module's pure functions, as the module docstring names them."""
+
+    initial_state: Callable[..., Tensor]
+    step: Callable[..., Tensor]
+    layers: Callable[..., Tensor]
+
+
+class PointWorld(World):
+    """An uncontrolled world of one object whose state (B, 4) is its pixel x, y and velocity (ballistic,
+    puck); a subclass binds its module's pure functions as `functions`."""
+
+    action_dim = 0
+    state_dim = 4
+    functions: PureFunctions
+
+    def initial_state(self, batch, generator):
+        return self.functions.initial_state(self.params, batch, generator)
+
+    def step(self, state, action=None):
+        return self.functions.step(state, action, self.params)
+
+    def layers(self, state):
+        return self.functions.layers(state, self.params)
+
+    def positions(self, state):
+        return state[:, None, 0:2]

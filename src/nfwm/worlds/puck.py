@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from . import render
-from .base import World, check, check_nonnegative, check_positive
+from .base import PointWorld, PureFunctions, check, check_nonnegative, check_positive, check_positive_int
 
 
 @dataclass(frozen=True)
@@ -60,9 +60,7 @@ class PuckParams:
     """A pixel belongs to the puck's mask where the puck's layer exceeds this."""
 
     def __post_init__(self):
-        for name in ("height", "width"):
-            v = getattr(self, name)
-            check(isinstance(v, int) and v > 0, name, v, "an integer > 0")
+        check_positive_int(self, "height", "width")
         check_positive(self, "dt_steps", "puck_sigma_px", "mask_threshold")
         check_nonnegative(self, "friction_per_step", "min_speed_px_per_step", "max_speed_px_per_step", "wall_px")
         check(self.min_speed_px_per_step <= self.max_speed_px_per_step, "min_speed_px_per_step",
@@ -115,21 +113,8 @@ def layers(state: Tensor, params: PuckParams) -> Tensor:
     return render.points(state[:, None, 0:2], params.puck_sigma_px, params.height, params.width)
 
 
-class PuckWorld(World):
+class PuckWorld(PointWorld):
     name = "puck"
     object_names = ("puck",)
-    action_dim = 0
-    state_dim = 4
     Params = PuckParams
-
-    def initial_state(self, batch, generator):
-        return initial_state(self.params, batch, generator)
-
-    def step(self, state, action=None):
-        return step(state, action, self.params)
-
-    def layers(self, state):
-        return layers(state, self.params)
-
-    def positions(self, state):
-        return state[:, None, 0:2]
+    functions = PureFunctions(initial_state, step, layers)
