@@ -24,8 +24,8 @@ import numpy as np
 from ..io import NfwmError
 from ..runs import METRICS_FILE, run_dir_for, run_key
 
-LABELS = {"neural_field": "neural field", "vae_lstm": "VAE-LSTM", "conv_lstm": "ConvLSTM", "physics": "physics baseline",
-          "physics_predictor": "physics, predictor-scored"}
+LABELS = {"neural_field": "neural field", "vae_lstm": "VAE-LSTM", "conv_lstm": "ConvLSTM",
+          "physics": "physics baseline", "physics_predictor": "physics, predictor-scored"}
 """How each model is named in tables, figures and notes."""
 ROLLOUTS_FILE = "rollouts.npz"
 """A run's stored evaluation sequences (written by the experiments)."""
@@ -127,7 +127,7 @@ def npz_has(path: Path, key: str) -> bool:
 
 
 def lookup(d, dotted: str):
-    """d[dotted] when a mapping holds the dotted key itself, else d["a"]["b"] for "a.b"; None where any part is absent."""
+    """d[dotted] where a mapping holds the dotted key itself, else d["a"]["b"] for "a.b"; None if any part is absent."""
     if isinstance(d, Mapping) and dotted in d:
         return d[dotted]
     for part in dotted.split("."):
