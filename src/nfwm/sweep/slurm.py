@@ -180,15 +180,12 @@ def _slurm_executor(ctx: _Context, opts: SlurmOptions, jobs: int | None):
     if opts.setup:
         params["setup"] = list(opts.setup)
     executor.update_parameters(**params)
-    _follow_without_sacct(submitit)
     return executor
 
 
-def _follow_without_sacct(submitit) -> None:
-    """On a cluster without accounting, stop submitit calling sacct (which only fails, noisily).
-
-    Jobs then stay in state UNKNOWN for submitit; `_run_slurm` tells from squeue which left.
-    """
+def _has_accounting() -> bool:
+    """Whether sacct works on this cluster. Without accounting it only fails, noisily, so the driver
+    then asks submitit nothing that calls it (`_ended`) and tells from squeue which jobs left."""
     try:
         out = subprocess.run(["sacct", "-n", "-X", "-j", "1", "-o", "JobID"], capture_output=True, text=True,
                              timeout=60)
@@ -197,7 +194,19 @@ def _follow_without_sacct(submitit) -> None:
         works = False
     if not works:
         print("note: sacct does not work on this cluster (no accounting): following the jobs with squeue")
-        submitit.slurm.slurm.SlurmJob.watcher._make_command = lambda: None
+    return works
+
+
+def _ended(job, accounting: bool) -> bool:
+    """Whether a submitted job has ended. With accounting, submitit's `job.done()`; without, its
+    result file only (`job.done()` would also ask sacct): a job that died without one is found
+    from squeue (`_settle_vanished`)."""
+    if accounting:
+        return job.done()
+    folder = job.paths.folder
+    with contextlib.suppress(OSError):
+        folder.chmod(folder.stat().st_mode)  # refreshes a network file system's view of it, as job.done() does
+    return job.paths.result_pickle.exists()
 
 
 def _squeue_ids() -> set[str] | None:
@@ -216,6 +225,7 @@ def _run_slurm(ctx: _Context, todo: list[RunSpec], opts: SlurmOptions, jobs: int
     from tqdm import tqdm
 
     executor = _slurm_executor(ctx, opts, jobs)
+    accounting = _has_accounting()
     statuses: dict[str, str] = {}
     queue = list(todo)
     stopped_by = []
@@ -252,7 +262,7 @@ def _run_slurm(ctx: _Context, todo: list[RunSpec], opts: SlurmOptions, jobs: int
             array_id = next(iter(submitted.values())).job_id.split("_")[0]
             tqdm.write(f"submitted {len(submitted)} job(s) as Slurm job array {array_id} "
                        f"(logs in {Path(executor.folder).parent}); waiting")
-            queue += _wait(submitted, settle, show, poll_s)
+            queue += _wait(submitted, accounting, settle, show, poll_s)
     except KeyboardInterrupt:
         raise _Stopped(stopped_by[0] if stopped_by else signal.SIGINT) from None
     finally:
@@ -284,14 +294,14 @@ def _submit(ctx: _Context, executor, ready: list[RunSpec]) -> dict:
         raise NfwmError(f"sbatch refused the job array: {str(exc).strip().splitlines()[-1]}") from None
 
 
-def _wait(submitted: dict, settle, show, poll_s: float) -> list[RunSpec]:
+def _wait(submitted: dict, accounting: bool, settle, show, poll_s: float) -> list[RunSpec]:
     """Wait for every submitted job and settle its run; returns the runs another sweep took first."""
     busy = []
     missing: dict[RunSpec, int] = {}
     last_queue_check = time.monotonic()
     while submitted:
         for spec, job in list(submitted.items()):
-            if not job.done():
+            if not _ended(job, accounting):
                 continue
             del submitted[spec]
             try:
@@ -307,19 +317,20 @@ def _wait(submitted: dict, settle, show, poll_s: float) -> list[RunSpec]:
                     settle(key, r["status"], r.get("why", ""), r.get("log", ""))
         if submitted and time.monotonic() - last_queue_check > 30:
             last_queue_check = time.monotonic()
-            _settle_vanished(submitted, missing, settle)
+            _settle_vanished(submitted, accounting, missing, settle)
         show(submitted)
         if submitted:
             time.sleep(poll_s)
     return busy
 
 
-def _settle_vanished(submitted: dict, missing: dict, settle) -> None:
+def _settle_vanished(submitted: dict, accounting: bool, missing: dict, settle) -> None:
     """Without accounting (no sacct) submitit cannot tell that a job died without a result; a job
     that has left the queue twice in a row without one has: settle it as failed."""
     ids = _squeue_ids()
     for spec, job in list(submitted.items()):
-        if ids is None or job.state.upper() != "UNKNOWN" or job.job_id in ids:
+        # job.state asks sacct: only with accounting (without it every job is UNKNOWN to submitit).
+        if ids is None or (accounting and job.state.upper() != "UNKNOWN") or job.job_id in ids:
             missing.pop(spec, None)
             continue
         missing[spec] = missing.get(spec, 0) + 1
