@@ -41,7 +41,10 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
+import tomli_w
+
 from .io import NfwmError, atomic_write_text
+from .runs import run_dir_for
 
 EXPERIMENTS = ("prediction", "catching")
 SECTIONS = ("data", "train", "model", "extra")
@@ -101,9 +104,8 @@ class TrainConfig:
     precision: Literal["auto", "float32", "bfloat16"] = "float32"
     """The training step's arithmetic: "bfloat16" runs its forward under torch.autocast (the
     convolutions and matmuls in bfloat16; the weights, the optimiser and the loss stay float32);
-    "auto" takes bfloat16 on a CPU with AMX tiles, where a field's step measured 2.8-3.5x faster,
-    and float32 elsewhere (bfloat16 measured 0.6-0.7x without AMX, 0.07-0.09x on AVX2; unmeasured on
-    CUDA). Evaluation always runs in float32. A resumed run keeps the precision it began with."""
+    "auto" takes bfloat16 on a CPU with AMX tiles, where it is faster, and float32 elsewhere
+    (docs/performance.md). Evaluation always runs in float32. A resumed run keeps its precision."""
 
 
 @dataclass
@@ -203,8 +205,9 @@ def check_fields(cls, table: dict, prefix: str, source: str = "", allowed=None, 
     out = {}
     for key, value in table.items():
         if key not in allowed:
-            raise _unknown(f"{prefix}.{key}", [f"{prefix}.{a}" for a in allowed], source)
-        out[key] = _check_value(f"{prefix}.{key}", value, hints[key], source, finite)
+            raise _unknown(f"{prefix}.{key}" if prefix else key, [f"{prefix}.{a}" if prefix else a for a in allowed],
+                           source)
+        out[key] = _check_value(f"{prefix}.{key}" if prefix else key, value, hints[key], source, finite)
     return out
 
 
@@ -217,24 +220,17 @@ def parse_dataclass(cls, table, prefix: str, source: str = "", finite: bool = Tr
     return cls(**check_fields(cls, table, prefix, source, finite=finite))
 
 
-def _check_section(name: str, table, source: str, allow_name: bool) -> dict:
-    """Check one section table (data, train, model, extra) of a layer; returns a checked copy."""
-    if not isinstance(table, dict):
-        raise NfwmError(f"{source}: {name} must be a table, got {_describe(table)}")
-    if name == "extra":
-        return copy.deepcopy(table)
-    # The model name is the `model` argument of resolve, not a layer setting.
-    allowed = ["kwargs"] if name == "model" and not allow_name else None
-    return check_fields(SECTION_CLASSES[name], table, name, source, allowed)
-
-
 def _check_layer(layer: dict, source: str) -> dict:
-    """Check a preset table or override layer holding only sections."""
+    """Check a preset table or override layer holding only sections (data, train, model, extra); returns a
+    checked copy. The model name is the `model` argument of resolve, not a layer setting."""
     out = {}
-    for key, value in layer.items():
+    for key, table in layer.items():
         if key not in SECTIONS:
             raise _unknown(key, SECTIONS, source)
-        out[key] = _check_section(key, value, source, allow_name=False)
+        if not isinstance(table, dict):
+            raise NfwmError(f"{source}: {key} must be a table, got {_describe(table)}")
+        out[key] = copy.deepcopy(table) if key == "extra" else \
+            check_fields(SECTION_CLASSES[key], table, key, source, ["kwargs"] if key == "model" else None)
     return out
 
 
@@ -260,10 +256,9 @@ def _check_min(key: str, value: int, minimum: int = 1) -> None:
 def validate(cfg: RunConfig) -> RunConfig:
     """Range checks across fields; returns cfg. Types are checked when the config is built."""
     d, t = cfg.data, cfg.train
-    if not cfg.world or not re.fullmatch(r"[A-Za-z0-9_\-]+", cfg.world):
-        raise NfwmError(f"world={cfg.world!r} is invalid: must be a non-empty name of letters, digits, _ or -")
-    if not cfg.model.name or not re.fullmatch(r"[A-Za-z0-9_\-]+", cfg.model.name):
-        raise NfwmError(f"model.name={cfg.model.name!r} is invalid: must be a non-empty name of letters, digits, _ or -")
+    for key, name in (("world", cfg.world), ("model.name", cfg.model.name)):
+        if not name or not re.fullmatch(r"[A-Za-z0-9_\-]+", name):
+            raise NfwmError(f"{key}={name!r} is invalid: must be a non-empty name of letters, digits, _ or -")
     _check_min("seed", cfg.seed, 0)
     _check_min("data.n_train", d.n_train)
     _check_min("data.n_test", d.n_test)
@@ -298,17 +293,7 @@ def from_dict(d: dict, source: str = "config") -> RunConfig:
     """A validated RunConfig from a nested dict (as `to_toml` writes it); missing keys take defaults."""
     if not isinstance(d, dict):
         raise NfwmError(f"{source}: a config must be a table, got {_describe(d)}")
-    top_hints = typing.get_type_hints(RunConfig)
-    top_allowed = [f.name for f in dataclasses.fields(RunConfig)]
-    kwargs = {}
-    for key, value in d.items():
-        if key not in top_allowed:
-            raise _unknown(key, top_allowed, source)
-        if key in SECTION_CLASSES:
-            kwargs[key] = SECTION_CLASSES[key](**_check_section(key, value, source, allow_name=True))
-        else:
-            kwargs[key] = _check_value(key, value, top_hints[key], source)
-    return validate(RunConfig(**kwargs))
+    return validate(RunConfig(**check_fields(RunConfig, d, "", source)))
 
 
 def to_dict(cfg: RunConfig) -> dict:
@@ -436,60 +421,20 @@ def resolve(preset: str | Path | dict, experiment: str, world: str, model: str, 
 # ---------------------------------------------------------------------------
 # TOML output, hashing and files.
 
-_BARE_KEY = re.compile(r"[A-Za-z0-9_\-]+")
-
-
-_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
-
-
-def _toml_string(text: str) -> str:
-    """A TOML basic string: quote, backslash and control characters escaped, the rest verbatim."""
-    return '"' + "".join(_ESCAPES.get(ch) or (f"\\u{ord(ch):04X}" if ord(ch) < 0x20 or ord(ch) == 0x7F else ch)
-                         for ch in text) + '"'
-
-
-def _toml_key(key: str) -> str:
-    return key if _BARE_KEY.fullmatch(key) else _toml_string(key)
-
-
-def _toml_value(value, key: str) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)  # shortest round-tripping form; always has '.', 'e' or is inf/nan
-    if isinstance(value, str):
-        return _toml_string(value)
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml_value(v, key) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{_toml_key(str(k))} = {_toml_value(v, key)}" for k, v in value.items()) + "}"
-    raise NfwmError(f"config value {key}={value!r} cannot be written as TOML ({type(value).__name__})")
-
-
-def _toml_table(path: list[str], table: dict, out: list[str]) -> None:
-    scalars = {k: v for k, v in table.items() if not isinstance(v, dict)}
-    tables = {k: v for k, v in table.items() if isinstance(v, dict)}
-    if path:
-        out.append("")
-        out.append("[" + ".".join(_toml_key(p) for p in path) + "]")
-    for k, v in scalars.items():
-        out.append(f"{_toml_key(str(k))} = {_toml_value(v, '.'.join(path + [str(k)]))}")
-    for k, v in tables.items():
-        _toml_table(path + [str(k)], v, out)
+def _check_writable(value, key: str) -> None:
+    """A one-line NfwmError naming the first value under `key` that TOML cannot hold (None, an object, a date)."""
+    if isinstance(value, (dict, list, tuple)):
+        for k, v in value.items() if isinstance(value, dict) else ((None, v) for v in value):
+            _check_writable(v, key if k is None else f"{key}.{k}" if key else str(k))
+    elif not isinstance(value, (bool, int, float, str)):
+        raise NfwmError(f"config value {key}={value!r} cannot be written as TOML ({type(value).__name__})")
 
 
 def to_toml(cfg: RunConfig | dict) -> str:
     """The config as TOML text; `from_dict(tomllib.loads(text))` gives it back."""
     d = to_dict(cfg) if isinstance(cfg, RunConfig) else cfg
-    out: list[str] = []
-    _toml_table([], d, out)
-    return "\n".join(out).lstrip("\n") + "\n"
+    _check_writable(d, "")
+    return tomli_w.dumps(d)
 
 
 def config_hash(cfg: RunConfig) -> str:
@@ -548,4 +493,4 @@ def load_config(path: str | Path) -> RunConfig:
 
 def run_path(cfg: RunConfig, root: str | Path = "runs") -> Path:
     """The run directory of the design: <root>/<experiment>/<world>/<model>/seed<k>."""
-    return Path(root) / cfg.experiment / cfg.world / cfg.model.name / f"seed{cfg.seed}"
+    return run_dir_for(root, cfg.experiment, cfg.world, cfg.model.name, cfg.seed)
