@@ -36,10 +36,12 @@ from . import body_schema
 from .macros import MOTOR_CHANNELS
 from .runs import LABELS, ROLLOUTS_FILE, lookup, npz_has, read_metrics, runs_of
 
-COLOURS = {"neural_field": "#2ca02c", "vae_lstm": "#ff7f0e", "conv_lstm": "#1f77b4", "physics": "0.35", "physics_predictor": "0.6"}
+COLOURS = {"neural_field": "#2ca02c", "vae_lstm": "#ff7f0e", "conv_lstm": "#1f77b4", "physics": "0.35",
+           "physics_predictor": "0.6"}
 TRUTH = "0.55"
 PAPER_MODELS = ("neural_field", "vae_lstm")
-SIGNED = LinearSegmentedColormap.from_list("nfwm_signed", [(0.0, 160 / 255, 80 / 255), (1, 1, 1), (1.0, 140 / 255, 0.0)])
+SIGNED = LinearSegmentedColormap.from_list("nfwm_signed",
+                                           [(0.0, 160 / 255, 80 / 255), (1, 1, 1), (1.0, 140 / 255, 0.0)])
 """Green for negative, white for zero, orange for positive (the paper's Fig. 6 and viz.signed)."""
 
 
@@ -79,6 +81,24 @@ def common_seed(by_model: dict[str, dict[int, Path]]) -> int:
     """The lowest seed every model has, else the lowest seed of the first model."""
     common = set.intersection(*(set(d) for d in by_model.values()))
     return min(common) if common else min(next(iter(by_model.values())))
+
+
+def common_seed_rollouts(by_model: dict[str, dict[int, Path]], keys, notes, figure: str,
+                         none: str) -> tuple[int, dict[str, dict[str, np.ndarray]]]:
+    """(seed, {model: {key: array}}) of the rollouts.npz of the common seed, for the models that have it.
+
+    No runs at all raise MissingRuns(f"{figure}: {none}"); paper models without runs are noted.
+    """
+    if not by_model:
+        raise MissingRuns(f"{figure}: {none}")
+    note_absent(notes, figure, PAPER_MODELS, by_model)
+    seed = common_seed(by_model)
+    data = {}
+    for m, dirs in by_model.items():
+        if seed in dirs:
+            with np.load(dirs[seed] / ROLLOUTS_FILE) as z:
+                data[m] = {k: z[k] for k in keys}
+    return seed, data
 
 
 def curves_on_common_steps(curves: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -121,15 +141,8 @@ def fig_trajectories(runs_dir, out_dir, notes: Optional[list] = None, n_columns:
     """Fig. 2: each column overlays one ballistic test sequence's true arc and each model's blind
     centroid path (one seed: the lowest that both models have)."""
     by = runs_of(runs_dir, "prediction", "ballistic", PAPER_MODELS, need=ROLLOUTS_FILE)
-    if not by:
-        raise MissingRuns("fig2_trajectories: no finished ballistic prediction run with rollouts.npz")
-    note_absent(notes, "fig2_trajectories", PAPER_MODELS, by)
-    seed = common_seed(by)
-    data = {}
-    for m, dirs in by.items():
-        if seed in dirs:
-            with np.load(dirs[seed] / ROLLOUTS_FILE) as z:
-                data[m] = {k: z[k] for k in ("pred_centroids", "positions", "frames", "n_observed")}
+    seed, data = common_seed_rollouts(by, ("pred_centroids", "positions", "frames", "n_observed"), notes,
+                                      "fig2_trajectories", "no finished ballistic prediction run with rollouts.npz")
     first = next(iter(data.values()))
     H, W = first["frames"].shape[-2:]
     n_obs = int(first["n_observed"])
@@ -165,15 +178,8 @@ def fig_arm_prediction(runs_dir, out_dir, notes: Optional[list] = None, n_blind_
     by = runs_of(runs_dir, "catching", "arm", PAPER_MODELS + ("conv_lstm",), need=ROLLOUTS_FILE)
     by = {m: {s: d for s, d in dirs.items() if npz_has(d / ROLLOUTS_FILE, "preds")} for m, dirs in by.items()}
     by = {m: dirs for m, dirs in by.items() if dirs}
-    if not by:
-        raise MissingRuns("fig3_arm_prediction: no finished catching world-model run with predictions in rollouts.npz")
-    note_absent(notes, "fig3_arm_prediction", PAPER_MODELS, by)
-    seed = common_seed(by)
-    rows = {}
-    for m, dirs in by.items():
-        if seed in dirs:
-            with np.load(dirs[seed] / ROLLOUTS_FILE) as z:
-                rows[m] = {k: z[k] for k in ("frames", "preds", "n_observed")}
+    seed, rows = common_seed_rollouts(by, ("frames", "preds", "n_observed"), notes, "fig3_arm_prediction",
+                                      "no finished catching world-model run with predictions in rollouts.npz")
     first = next(iter(rows.values()))
     frames, n_obs = first["frames"][0], int(first["n_observed"])  # (T, H, W)
     T = len(frames)
@@ -219,7 +225,8 @@ def fig_policy_learning(runs_dir, out_dir, notes: Optional[list] = None) -> list
         if cs:
             curves[m] = cs
     if not curves:
-        raise MissingRuns("fig4_policy_learning: no finished catching run with a policy curve (metrics.json policy.curve)")
+        raise MissingRuns("fig4_policy_learning: no finished catching run with a policy curve "
+                          "(metrics.json policy.curve)")
     note_absent(notes, "fig4_policy_learning", PAPER_MODELS + ("physics",), curves)
     fig = new_figure(4.2, 3.0, layout="constrained")
     ax = fig.add_subplot(1, 1, 1)
@@ -334,7 +341,8 @@ def per_step_references(frames: np.ndarray, n_obs: int) -> dict[str, np.ndarray]
     """MSE per blind step of the empty frame and of the last observed frame held, frames (k, T, H, W)."""
     blind = frames[:, n_obs:].astype(np.float64)  # (k, T - n_obs, H, W)
     last = frames[:, n_obs - 1: n_obs].astype(np.float64)
-    return {"empty frame": (blind ** 2).mean(axis=(0, 2, 3)), "last observed": ((blind - last) ** 2).mean(axis=(0, 2, 3))}
+    return {"empty frame": (blind ** 2).mean(axis=(0, 2, 3)),
+            "last observed": ((blind - last) ** 2).mean(axis=(0, 2, 3))}
 
 
 def horizon_curves(experiment: str, world: str, dirs: dict[int, Path]) -> list[np.ndarray]:
@@ -403,7 +411,8 @@ FIGURES = {
 }
 
 
-def write_figures(runs_dir, out_dir, notes: Optional[list] = None, body_schema_maps: Optional[dict] = None) -> list[Path]:
+def write_figures(runs_dir, out_dir, notes: Optional[list] = None,
+                  body_schema_maps: Optional[dict] = None) -> list[Path]:
     """Every figure whose runs exist, as PDF and PNG under out_dir; returns the files written.
 
     A figure without runs is skipped: its note goes to `notes` (if given) and to stderr.

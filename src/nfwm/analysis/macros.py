@@ -157,116 +157,132 @@ class MacroSpec:
     """The comment heading the macro sits under in results_macros.tex."""
 
 
-STAT_SUFFIXES = (("Median", "median"), ("Mean", "mean"), ("Std", "std"), ("IQRLow", "iqr_low"), ("IQRHigh", "iqr_high"))
-STAT_WORDS = {"median": "median", "mean": "mean", "std": "std (ddof=0)", "iqr_low": "25th percentile", "iqr_high": "75th percentile"}
-MODELS = {"NF": ("neural_field", "neural field"), "VAE": ("vae_lstm", "VAE-LSTM"), "Physics": ("physics", "physics baseline")}
+STAT_SUFFIXES = (("Median", "median"), ("Mean", "mean"), ("Std", "std"), ("IQRLow", "iqr_low"),
+                 ("IQRHigh", "iqr_high"))
+STAT_WORDS = {"median": "median", "mean": "mean", "std": "std (ddof=0)", "iqr_low": "25th percentile",
+              "iqr_high": "75th percentile"}
+MODELS = {"NF": ("neural_field", "neural field"), "VAE": ("vae_lstm", "VAE-LSTM"),
+          "Physics": ("physics", "physics baseline")}
 
 
-def build_sections() -> list[tuple[str, list[tuple[str, str, str, str]]]]:
-    """The paper's file as (section title, [(name, fmt, key, description)]) in its order."""
-    sections = []
+Row = tuple[str, str, str, str]
+"""One macro of the paper's file: (name, fmt, key, description)."""
 
-    for task, title in (("ballistic", "Ballistic Prediction Task"), ("puck", "Puck Prediction Task")):
-        rows = []
-        for tag in ("NF", "VAE"):
-            model, label = MODELS[tag]
-            for suffix, stat in STAT_SUFFIXES:
-                rows.append((f"{task}{tag}PredLoss{suffix}", "loss", f"{task}.{model}.pred_loss.{stat}",
-                             f"{task}: {label} blind prediction MSE over seeds, {STAT_WORDS[stat]}"))
-            rows.append((f"{task}{tag}PredLossMedianSci", "sci", f"{task}.{model}.pred_loss.median",
-                         f"{task}: {label} blind prediction MSE over seeds, median (scientific)"))
-        rows += [
-            (f"{task}TestU", "U", f"{task}.nf_vs_vae.U", f"{task}: Mann-Whitney U of neural field vs VAE-LSTM losses"),
-            (f"{task}TestP", "p_value", f"{task}.nf_vs_vae.p", f"{task}: its two-sided p"),
-            (f"{task}TestPFormatted", "p", f"{task}.nf_vs_vae.p", f"{task}: its p as written in the text"),
-        ]
-        sections.append((title, rows))
 
-    rows = []
-    for tag in ("NF", "VAE", "Physics"):
-        model, label = MODELS[tag]
-        base = f"catching.{model}.catch_rate"
-        what = f"catching: {label} real-physics catch rate over seeds"
-        rows += [
-            (f"dpmc{tag}CatchMedian", "percent", f"{base}.median", f"{what}, median"),
-            (f"dpmc{tag}CatchMedianRaw", "rate", f"{base}.median", f"{what}, median (raw fraction)"),
-            (f"dpmc{tag}CatchIQRLow", "percent", f"{base}.iqr_low", f"{what}, 25th percentile"),
-            (f"dpmc{tag}CatchIQRHigh", "percent", f"{base}.iqr_high", f"{what}, 75th percentile"),
-            (f"dpmc{tag}CatchMean", "percent", f"{base}.mean", f"{what}, mean"),
-            (f"dpmc{tag}CatchStd", "percent", f"{base}.std", f"{what}, std (ddof=0)"),
-        ]
-    for other, key, label in (("VAE", "nf_vs_vae", "VAE-LSTM"), ("Physics", "nf_vs_physics", "physics baseline")):
-        rows += [
-            (f"dpmcNFvs{other}TestU", "U", f"catching.{key}.U", f"catching: Mann-Whitney U of neural field vs {label} catch rates"),
-            (f"dpmcNFvs{other}TestP", "p_value", f"catching.{key}.p", "catching: its two-sided p"),
-            (f"dpmcNFvs{other}TestPFormatted", "p", f"catching.{key}.p", "catching: its p as written in the text"),
-        ]
-    sections.append(("DPMC Controller Task", rows))
+def stat_rows(name: str, base: str, what: str, stats) -> list[Row]:
+    """(name + suffix, fmt, base.stat, "what, words") for each (suffix, fmt, stat, words) of `stats`."""
+    return [(f"{name}{suffix}", fmt, f"{base}.{stat}", f"{what}, {words}") for suffix, fmt, stat, words in stats]
 
-    sections.append(("Derived Metrics", [
-        (f"dpmc{tag}TransferEfficiency", "percent", f"catching.{MODELS[tag][0]}.transfer_efficiency",
-         f"catching: median {MODELS[tag][1]} catch rate / median physics-baseline catch rate")
-        for tag in ("NF", "VAE")
-    ]))
 
-    what = "body schema: overall selectivity per seed (mean of the 4 motor channels)"
-    rows = [(f"bodySchemaSelectivity{suffix}", "selectivity", f"body_schema.selectivity.{stat}", f"{what}, {STAT_WORDS[stat]}")
-            for suffix, stat in STAT_SUFFIXES]
-    rows += [
-        ("bodySchemaNumSeeds", "count", "body_schema.selectivity.n", "body schema: number of seeds"),
-        ("bodySchemaTestW", "W", "body_schema.vs_one.W", "body schema: Wilcoxon W+ of overall selectivity - 1"),
-        ("bodySchemaTestP", "p_value", "body_schema.vs_one.p", "body schema: its one-sided (greater) exact p"),
-        ("bodySchemaTestPFormatted", "p", "body_schema.vs_one.p", "body schema: its p as written in the text"),
-    ]
-    for channel in MOTOR_CHANNELS:
-        camel = "".join(part.capitalize() if part.islower() else part for part in channel.split("_"))  # ShoulderC
-        for suffix, stat in STAT_SUFFIXES[:3]:
-            rows.append((f"bodySchema{camel}Selectivity{suffix}", "selectivity", f"body_schema.{channel}.selectivity.{stat}",
-                         f"body schema: {channel} channel selectivity over seeds, {STAT_WORDS[stat]}"))
-    for channel in MOTOR_CHANNELS:
-        camel = "".join(part.capitalize() if part.islower() else part for part in channel.split("_"))
-        rows += [
-            (f"bodySchema{camel}TestP", "p_value", f"body_schema.{channel}.vs_one.p",
-             f"body schema: one-sided exact Wilcoxon p of {channel} selectivity > 1"),
-            (f"bodySchema{camel}TestPFormatted", "p", f"body_schema.{channel}.vs_one.p", "body schema: its p as written in the text"),
-        ]
-    rows += [
-        ("bodySchemaLossCorrelationRho", "rho", "body_schema.loss_correlation.rho",
-         "body schema: Spearman rho of world-model loss vs overall selectivity over seeds"),
-        ("bodySchemaLossCorrelationP", "p_value", "body_schema.loss_correlation.p", "body schema: its two-sided p"),
-        ("bodySchemaLossCorrelationPFormatted", "p", "body_schema.loss_correlation.p", "body schema: its p as written in the text"),
-    ]
-    sections.append(("Body Schema Selectivity (Experiment 4)", rows))
+def summary_stats(fmt: str, suffixes=STAT_SUFFIXES) -> list[tuple[str, str, str, str]]:
+    """stat_rows' stats of a summary over seeds: median, mean, std, IQR bounds, each in one format."""
+    return [(suffix, fmt, stat, STAT_WORDS[stat]) for suffix, stat in suffixes]
 
+
+def p_rows(name: str, key: str, scope: str, words: str = "its two-sided p") -> list[Row]:
+    """The raw p-value (name + "P") and the p as written in the text (name + "PFormatted"), both at key."""
+    return [(f"{name}P", "p_value", key, f"{scope}: {words}"),
+            (f"{name}PFormatted", "p", key, f"{scope}: its p as written in the text")]
+
+
+CATCH_STATS = (("Median", "percent", "median", "median"), ("MedianRaw", "rate", "median", "median (raw fraction)"),
+               ("IQRLow", "percent", "iqr_low", "25th percentile"),
+               ("IQRHigh", "percent", "iqr_high", "75th percentile"),
+               ("Mean", "percent", "mean", "mean"), ("Std", "percent", "std", "std (ddof=0)"))
+"""stat_rows' stats of a catch rate: its summary in percent, the median also as a raw fraction."""
+DISPLACEMENT_STATS = (("MeanDisp", "displacement", "mean", "mean"), ("MedianDisp", "displacement", "median", "median"),
+                      ("MaxDisp", "displacement", "max", "max"),
+                      ("PNinetyFiveDisp", "displacement", "p95", "95th percentile"))
+"""stat_rows' stats of the centroid displacement per blind step."""
+
+
+def prediction_rows(task: str) -> list[Row]:
+    """Experiment 1 on one task: each model's loss over seeds, the Mann-Whitney test."""
     rows = []
     for tag in ("NF", "VAE"):
         model, label = MODELS[tag]
-        what = f"failure: {label} centroid displacement per blind step, pixels, pooled over seeds and sequences"
-        rows += [
-            (f"failure{tag}MeanDisp", "displacement", f"failure.{model}.mean", f"{what}, mean"),
-            (f"failure{tag}MedianDisp", "displacement", f"failure.{model}.median", f"{what}, median"),
-            (f"failure{tag}MaxDisp", "displacement", f"failure.{model}.max", f"{what}, max"),
-            (f"failure{tag}PNinetyFiveDisp", "displacement", f"failure.{model}.p95", f"{what}, 95th percentile"),
-            (f"failure{tag}TeleportRate", "percent", f"failure.{model}.teleport_rate_frame",
-             f"failure: {label} fraction of blind steps over the threshold"),
-            (f"failure{tag}SeqTeleportRate", "percent", f"failure.{model}.teleport_rate_sequence",
-             f"failure: {label} fraction of sequences with any step over the threshold"),
-        ]
-    rows += [
-        ("failureMaxDispRatio", "ratio", "failure.max_ratio", "failure: VAE-LSTM max displacement / neural field max displacement"),
-        ("failureThreshold", "ratio", "failure.threshold_px", "failure: teleport threshold, pixels"),
-        ("failureTestU", "U", "failure.test.U",
-         "failure: Mann-Whitney U of VAE-LSTM vs neural field per-sequence max displacement (the paper does not name the samples)"),
-        ("failureTestP", "p_value", "failure.test.p", "failure: its two-sided p"),
-        ("failureTestPFormatted", "p", "failure.test.p", "failure: its p as written in the text"),
-    ]
-    sections.append(("Failure Mode Analysis (Prediction Discontinuity)", rows))
+        rows += stat_rows(f"{task}{tag}PredLoss", f"{task}.{model}.pred_loss",
+                          f"{task}: {label} blind prediction MSE over seeds", summary_stats("loss"))
+        rows.append((f"{task}{tag}PredLossMedianSci", "sci", f"{task}.{model}.pred_loss.median",
+                     f"{task}: {label} blind prediction MSE over seeds, median (scientific)"))
+    rows.append((f"{task}TestU", "U", f"{task}.nf_vs_vae.U",
+                 f"{task}: Mann-Whitney U of neural field vs VAE-LSTM losses"))
+    return rows + p_rows(f"{task}Test", f"{task}.nf_vs_vae.p", task)
 
-    sections.append(("Sample Sizes", [
-        ("numSeeds", "count", "n_seeds", "seeds per model and experiment"),
-        ("numEpisodesPerSeed", "count", "catching.n_episodes", "real-physics evaluation episodes per catching policy"),
-    ]))
-    return sections
+
+def catching_rows() -> list[Row]:
+    """Experiment 2: each model's real catch rate over seeds, the neural field's two Mann-Whitney tests."""
+    rows = []
+    for tag in ("NF", "VAE", "Physics"):
+        model, label = MODELS[tag]
+        rows += stat_rows(f"dpmc{tag}Catch", f"catching.{model}.catch_rate",
+                          f"catching: {label} real-physics catch rate over seeds", CATCH_STATS)
+    for other, key, label in (("VAE", "nf_vs_vae", "VAE-LSTM"), ("Physics", "nf_vs_physics", "physics baseline")):
+        rows.append((f"dpmcNFvs{other}TestU", "U", f"catching.{key}.U",
+                     f"catching: Mann-Whitney U of neural field vs {label} catch rates"))
+        rows += p_rows(f"dpmcNFvs{other}Test", f"catching.{key}.p", "catching")
+    return rows
+
+
+def camel(channel: str) -> str:
+    """A motor channel's name in a macro: shoulder_C -> ShoulderC."""
+    return "".join(part.capitalize() if part.islower() else part for part in channel.split("_"))
+
+
+def body_schema_rows() -> list[Row]:
+    """Experiment 3: overall and per-channel selectivity over seeds, the Wilcoxon tests, the loss correlation."""
+    rows = stat_rows("bodySchemaSelectivity", "body_schema.selectivity",
+                     "body schema: overall selectivity per seed (mean of the 4 motor channels)",
+                     summary_stats("selectivity"))
+    rows += [("bodySchemaNumSeeds", "count", "body_schema.selectivity.n", "body schema: number of seeds"),
+             ("bodySchemaTestW", "W", "body_schema.vs_one.W", "body schema: Wilcoxon W+ of overall selectivity - 1")]
+    rows += p_rows("bodySchemaTest", "body_schema.vs_one.p", "body schema", "its one-sided (greater) exact p")
+    for channel in MOTOR_CHANNELS:
+        rows += stat_rows(f"bodySchema{camel(channel)}Selectivity", f"body_schema.{channel}.selectivity",
+                          f"body schema: {channel} channel selectivity over seeds",
+                          summary_stats("selectivity", STAT_SUFFIXES[:3]))
+    for channel in MOTOR_CHANNELS:
+        rows += p_rows(f"bodySchema{camel(channel)}Test", f"body_schema.{channel}.vs_one.p", "body schema",
+                       f"one-sided exact Wilcoxon p of {channel} selectivity > 1")
+    rows.append(("bodySchemaLossCorrelationRho", "rho", "body_schema.loss_correlation.rho",
+                 "body schema: Spearman rho of world-model loss vs overall selectivity over seeds"))
+    return rows + p_rows("bodySchemaLossCorrelation", "body_schema.loss_correlation.p", "body schema")
+
+
+def failure_rows() -> list[Row]:
+    """Experiment 1's failure modes: each model's displacement per blind step, teleport rates, the test."""
+    rows = []
+    for tag in ("NF", "VAE"):
+        model, label = MODELS[tag]
+        rows += stat_rows(f"failure{tag}", f"failure.{model}", f"failure: {label} centroid displacement per blind "
+                          "step, pixels, pooled over seeds and sequences", DISPLACEMENT_STATS)
+        rows += [(f"failure{tag}TeleportRate", "percent", f"failure.{model}.teleport_rate_frame",
+                  f"failure: {label} fraction of blind steps over the threshold"),
+                 (f"failure{tag}SeqTeleportRate", "percent", f"failure.{model}.teleport_rate_sequence",
+                  f"failure: {label} fraction of sequences with any step over the threshold")]
+    rows += [
+        ("failureMaxDispRatio", "ratio", "failure.max_ratio",
+         "failure: VAE-LSTM max displacement / neural field max displacement"),
+        ("failureThreshold", "ratio", "failure.threshold_px", "failure: teleport threshold, pixels"),
+        ("failureTestU", "U", "failure.test.U", "failure: Mann-Whitney U of VAE-LSTM vs neural field per-sequence "
+         "max displacement (the paper does not name the samples)"),
+    ]
+    return rows + p_rows("failureTest", "failure.test.p", "failure")
+
+
+def build_sections() -> list[tuple[str, list[Row]]]:
+    """The paper's file as (section title, [(name, fmt, key, description)]) in its order."""
+    derived = [(f"dpmc{tag}TransferEfficiency", "percent", f"catching.{MODELS[tag][0]}.transfer_efficiency",
+                f"catching: median {MODELS[tag][1]} catch rate / median physics-baseline catch rate")
+               for tag in ("NF", "VAE")]
+    sizes = [("numSeeds", "count", "n_seeds", "seeds per model and experiment"),
+             ("numEpisodesPerSeed", "count", "catching.n_episodes",
+              "real-physics evaluation episodes per catching policy")]
+    return [("Ballistic Prediction Task", prediction_rows("ballistic")),
+            ("Puck Prediction Task", prediction_rows("puck")),
+            ("DPMC Controller Task", catching_rows()), ("Derived Metrics", derived),
+            ("Body Schema Selectivity (Experiment 4)", body_schema_rows()),
+            ("Failure Mode Analysis (Prediction Discontinuity)", failure_rows()), ("Sample Sizes", sizes)]
 
 
 SECTIONS: list[tuple[str, list[str]]] = []

@@ -174,7 +174,8 @@ def bootstrap_ci(
     bootstrap distribution. With one value per group the interval collapses to the
     estimate; an empty group, or any NaN among the bootstrap statistics, gives NaN.
     """
-    groups = [as_array(g) for g in x] if isinstance(x, (list, tuple)) and len(x) and np.ndim(x[0]) > 0 else [as_array(x)]
+    stratified = isinstance(x, (list, tuple)) and len(x) and np.ndim(x[0]) > 0
+    groups = [as_array(g) for g in x] if stratified else [as_array(x)]
     out = {"estimate": NAN, "low": NAN, "high": NAN, "level": float(level), "n_boot": int(n_boot), "seed": int(seed)}
     if any(g.size == 0 for g in groups):
         return out
