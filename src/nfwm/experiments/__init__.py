@@ -1,8 +1,10 @@
 """Experiments: each turns a resolved `RunConfig` into a run directory.
 
     prediction   Experiment 1: blind prediction on ballistic and puck (prediction.py)
-    catching     Experiment 2: catching policy learned inside a frozen world model (catching.py)
-    body_schema  Experiment 3: an analysis of the catching runs' arm world models (body_schema.py)
+    catching     Experiment 2: catching policy learned inside a frozen world model (catching/)
+
+Experiment 3 (body schema) has no runs of its own: it is an analysis of the catching runs'
+arm world models (`nfwm.analysis.body_schema`).
 
 A run directory is `runs/<experiment>/<world>/<model>/seed<k>/` (`nfwm.runs` owns the layout).
 A run is finished when its `metrics.json` exists: it is written last, atomically, so its
