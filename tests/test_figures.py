@@ -79,6 +79,7 @@ from nfwm.config import from_dict, save_config  # noqa: E402
 from nfwm.data import generate  # noqa: E402
 from nfwm.io import NfwmError  # noqa: E402
 from nfwm.models import build_model  # noqa: E402
+from nfwm.runs import run_dir_for  # noqa: E402
 from nfwm.training import fit  # noqa: E402
 from nfwm.worlds import make_world  # noqa: E402
 
@@ -151,7 +152,8 @@ def test_pretrained_is_loaded_from_package_data_or_refused_clearly(trained_run, 
 
 
 def test_animate_stored_rollouts_with_motor_channels(runs, tmp_path):
-    path = animate.animate_run(runs / "catching" / "arm" / "neural_field" / "seed0", tmp_path / "r.gif", source="rollouts")
+    run = run_dir_for(runs, "catching", "arm", "neural_field", 0)
+    path = animate.animate_run(run, tmp_path / "r.gif", source="rollouts")
     gif = read_gif(path)
     assert gif.shape[0] == 7  # T - 1 predictions of the stored sequence
     with pytest.raises(NfwmError, match="neither a world model checkpoint nor rollouts.npz"):

@@ -21,6 +21,7 @@ import scipy.stats
 from nfwm.analysis import macros, report
 from nfwm.analysis.macros import MACRO_SPECS, MISSING
 from nfwm.io import atomic_savez, atomic_write_json, atomic_write_jsonl
+from nfwm.runs import run_dir_for
 
 SEEDS = (0, 1, 2)
 T, N_OBS = 8, 3
@@ -34,7 +35,7 @@ ARM_LOSS = {0: 3e-3, 1: 2e-3, 2: 1e-3}
 
 
 def run_dir(root: Path, exp: str, world: str, model: str, seed: int) -> Path:
-    return root / exp / world / model / f"seed{seed}"
+    return run_dir_for(root, exp, world, model, seed)
 
 
 def ball_rollouts(seed: int, model: str, H: int = 8, W: int = 8, k: int = 4) -> dict:
@@ -44,9 +45,11 @@ def ball_rollouts(seed: int, model: str, H: int = 8, W: int = 8, k: int = 4) -> 
     with one jump of 10 + seed px in sequence 1; the ConvLSTM's 0.4 px.
     """
     t = np.arange(T, dtype=np.float64)
-    pos = np.stack([1 + 0.5 * t, 1 + 0.4 * t], axis=-1)[None].repeat(k, 0) + np.arange(k)[:, None, None] * 0.3  # (k, T, 2)
+    pos = np.stack([1 + 0.5 * t, 1 + 0.4 * t], axis=-1)[None].repeat(k, 0)  # (k, T, 2)
+    pos = pos + np.arange(k)[:, None, None] * 0.3
     yy, xx = np.mgrid[0:H, 0:W]
-    frames = np.exp(-((xx[None, None] - pos[..., 0, None, None]) ** 2 + (yy[None, None] - pos[..., 1, None, None]) ** 2) / 2)
+    dx, dy = xx[None, None] - pos[..., 0, None, None], yy[None, None] - pos[..., 1, None, None]
+    frames = np.exp(-(dx ** 2 + dy ** 2) / 2)
     L = T - N_OBS - 1
     if model == "neural_field":
         d = np.full((k, L), 0.5)
@@ -257,7 +260,8 @@ def test_beyond_the_paper_iqm_ci_probability_of_improvement_and_conv_lstm(full, 
     assert b["catching"]["models"]["neural_field"]["transfer_efficiency"] == pytest.approx(0.85 / 0.9)
     conv = b["ballistic"]["models"]["conv_lstm"]
     assert conv["median"] == pytest.approx(2.5e-3) and conv["n"] == 3
-    assert b["ballistic"]["comparisons"]["neural_field_vs_conv_lstm"]["probability_of_improvement"] == pytest.approx(6 / 9)
+    conv = b["ballistic"]["comparisons"]["neural_field_vs_conv_lstm"]
+    assert conv["probability_of_improvement"] == pytest.approx(6 / 9)
     assert b["failure"]["ballistic"]["conv_lstm"]["max"] == pytest.approx(0.4)
     # A fixed bootstrap seed: the same runs give the same intervals.
     again = json.loads(report.write_report(root, tmp_path, figures=False, n_boot=200)["results"].read_text())

@@ -85,7 +85,7 @@ def test_wilcoxon_reproduces_the_papers_exact_p_values(w_plus, p):
 @pytest.mark.parametrize("n", [1, 2, 3, 5, 10, 12])
 def test_wilcoxon_is_scipys_call_on_x_minus_one(n):
     # Continuous values, so no ties and no zeros: SciPy's exact branch. (With ties SciPy
-    # switches to a permutation test, about a second per call: not exercised here.)
+    # switches to a full permutation test, too slow for this loop: not exercised here.)
     rng = np.random.default_rng(n)
     for _ in range(5):
         x = rng.uniform(0.0, 3.0, n)
@@ -181,7 +181,8 @@ def test_bootstrap_ci_is_deterministic_and_covers_a_tight_median():
     a = stats.bootstrap_ci(x, np.median, n_boot=2000, seed=7)
     assert a == stats.bootstrap_ci(x, np.median, n_boot=2000, seed=7)
     # the seed matters (the mean's bootstrap distribution is continuous, so two seeds differ)
-    assert stats.bootstrap_ci(x, np.mean, n_boot=2000, seed=7)["low"] != stats.bootstrap_ci(x, np.mean, n_boot=2000, seed=8)["low"]
+    low = {seed: stats.bootstrap_ci(x, np.mean, n_boot=2000, seed=seed)["low"] for seed in (7, 8)}
+    assert low[7] != low[8]
     assert a["estimate"] == np.median(x)
     assert a["low"] <= np.median(x) <= a["high"]
     assert a["high"] - a["low"] < 0.005
