@@ -49,16 +49,19 @@ class RunSpec:
 
 
 def _describe(value) -> str:
+    """A value and its type, for an error message: "str '3'"."""
     return f"{type(value).__name__} {value!r}"
 
 
 def _check_seeds(value, where: str) -> int:
+    """A seed count (an integer >= 1), or an NfwmError naming where it came from."""
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise NfwmError(f"{where} must be an integer >= 1, got {_describe(value)}")
     return value
 
 
 def _check_names(value, where: str, allowed=None) -> list:
+    """A non-empty list of distinct names (from allowed, if given), or an NfwmError naming where."""
     if not isinstance(value, (list, tuple)) or not value:
         raise NfwmError(f"{where} must be a non-empty list of names, got {_describe(value)}")
     for name in value:

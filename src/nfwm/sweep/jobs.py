@@ -24,10 +24,12 @@ INTERRUPTED = 143  # `nfwm train` after SIGTERM or SIGUSR2: checkpointed, can be
 
 
 def _now() -> str:
+    """The time now, UTC, to the second, as sweep.jsonl writes it."""
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
 def _usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity), which local trainings share."""
     with contextlib.suppress(AttributeError):
         return len(os.sched_getaffinity(0))
     return os.cpu_count() or 1
@@ -50,6 +52,7 @@ def _try_lock(run_dir: Path) -> int | None:
 
 
 def _is_locked(run_dir: Path) -> bool:
+    """Whether another process holds the run's lock now."""
     fd = _try_lock(run_dir)
     if fd is None:
         return True
@@ -58,6 +61,7 @@ def _is_locked(run_dir: Path) -> bool:
 
 
 def _exit_text(rc: int) -> str:
+    """A training's return code in words: "exit 1", "killed by SIGKILL"."""
     if rc < 0:
         with contextlib.suppress(ValueError):
             return f"killed by {signal.Signals(-rc).name}"
@@ -85,6 +89,7 @@ class _Context:
     """local or slurm, for the log."""
 
     def argv(self, spec: RunSpec) -> list[str]:
+        """The `nfwm train` command line of one run."""
         argv = [*self.train_cmd, "--experiment", spec.experiment, "--world", spec.world, "--model", spec.model,
                 "--seed", str(spec.seed), "--preset", self.preset, "--runs", self.runs_dir, "--no-progress"]
         for text in self.overrides:
@@ -94,6 +99,7 @@ class _Context:
         return argv
 
     def env(self) -> dict:
+        """The environment of a training: this one, with its thread count."""
         # Read at launch time: a Slurm job's own environment (CUDA_VISIBLE_DEVICES...) must win.
         threads = str(self.threads)
         return {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "PYTHONUNBUFFERED": "1"}

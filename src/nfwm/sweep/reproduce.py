@@ -40,6 +40,7 @@ def _preset_arg(preset: str | Path) -> str:
 
 
 def _threads_override(overrides) -> int | None:
+    """The train.threads an override sets (a positive integer), or None."""
     for text in overrides:
         layer = parse_override(text)
         value = layer.get("train", {}).get("threads") if isinstance(layer.get("train"), dict) else None
@@ -49,6 +50,7 @@ def _threads_override(overrides) -> int | None:
 
 
 def _write_report(runs_dir: Path) -> dict | None:
+    """Write the report of runs_dir and say where it is; None if the report module is not available."""
     try:
         from ..analysis.report import write_report
     except ImportError as exc:

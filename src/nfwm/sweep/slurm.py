@@ -48,6 +48,7 @@ class SlurmOptions:
 
 
 def _check_slurm_options(o: SlurmOptions) -> None:
+    """A one-line NfwmError for an option of a Slurm job out of its range."""
     for name, value, minimum in (("time_min", o.time_min, 1), ("gpus", o.gpus, 0), ("cpus", o.cpus, 1),
                                  ("max_timeouts", o.max_timeouts, 0)):
         if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
@@ -66,6 +67,7 @@ class _Stopped(Exception):
 
 
 def _submitit():
+    """The submitit module, or an NfwmError saying how to install it."""
     try:
         import submitit
     except ImportError:
@@ -94,6 +96,7 @@ class SlurmRun:
 
     @staticmethod
     def _job_ids() -> dict:
+        """This Slurm job's id (array_task for an array) and restart count, for the log."""
         env = os.environ
         job = env.get("SLURM_JOB_ID", "")
         if env.get("SLURM_ARRAY_JOB_ID") and env.get("SLURM_ARRAY_TASK_ID"):
@@ -130,6 +133,7 @@ class SlurmRun:
         return {"runs": {key: {"status": status, "why": why, "returncode": rc, "log": str(r.log_path)}}}
 
     def checkpoint(self, *args, **kwargs):
+        """Stop the training at a checkpoint, log the run as requeued and return this job to resubmit."""
         from submitit.helpers import DelayedSubmission
 
         r = self._running
@@ -160,6 +164,7 @@ class SlurmRun:
 
 
 def _slurm_executor(ctx: _Context, opts: SlurmOptions, jobs: int | None):
+    """A submitit SlurmExecutor whose jobs are sized by opts, at most `jobs` of them running at once."""
     submitit = _submitit()
     folder = Path(opts.folder) if opts.folder else Path(ctx.runs_dir) / ".submitit"
     try:
