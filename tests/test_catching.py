@@ -8,20 +8,16 @@ exactly without training anything to competence.
 from __future__ import annotations
 
 import importlib.util
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from nfwm import checkpoint
 from nfwm.config import resolve
 from nfwm.data import EVAL_EPISODES_SEED
 from nfwm.experiments import catching
-from nfwm.experiments.catching import diagnostics, stages
-from nfwm.experiments.catching import predictor as predictor_stage
-from nfwm.io import NfwmError, read_jsonl
+from nfwm.experiments.catching import stages
+from nfwm.io import NfwmError
 from nfwm.models import build_model
 from nfwm.models.catch_predictor import CatchPredictor
 from nfwm.models.policy import (PhysicsSimulator, Policy, PolicyController, PolicyTrainer, WorldModelSimulator,
@@ -29,14 +25,7 @@ from nfwm.models.policy import (PhysicsSimulator, Policy, PolicyController, Poli
 from nfwm.worlds import arm, make_world
 from nfwm.worlds.arm import ArmWorld
 
-ROOT = Path(__file__).resolve().parents[1]
-WORLD = dict(height=15, width=40, ball_start_height_m=0.9, dt_s=0.02, episode_steps=8, substeps=1)
-N_OBS = 3
-SMALL = dict(channels=[4, 4], feature_dim=8, hidden_dim=8)
-
-
-def tiny_world(cls=ArmWorld, **overrides):
-    return cls(**{**WORLD, **overrides})
+from catching_tiny import N_OBS, ROOT, SMALL, WORLD, tiny_config, tiny_preset, tiny_world
 
 
 def tiny_parts(world, seed=0):
@@ -66,7 +55,7 @@ def policy_grads(trainer, starts):
     return torch.cat([p.grad.flatten() for p in trainer.policy.parameters() if p.grad is not None])
 
 
-# ---- the frozen simulator ---------------------------------------------------------------
+# ---- the frozen simulator ---------------------------------------------------------------------
 
 def test_policy_training_never_updates_the_world_model_or_the_catch_predictor(tmp_path, monkeypatch):
     world = tiny_world()
@@ -240,7 +229,7 @@ def test_a_bfloat16_policy_step_keeps_the_simulators_in_float32(simulator):
         torch.testing.assert_close(out["states"], replay.states, rtol=1e-5, atol=1e-6)
 
 
-# ---- deployment ------------------------------------------------------------------------------
+# ---- deployment -------------------------------------------------------------------------------
 
 def test_evaluation_episodes_are_fixed_and_shared():
     world = tiny_world()
@@ -283,128 +272,6 @@ def test_settings_are_checked():
         catching.check_config(resolve(tiny_preset(), "catching", "ballistic", "neural_field"))
 
 
-# ---- end to end, and resume --------------------------------------------------------------------
-
-def tiny_preset() -> dict:
-    return {"catching": {
-        "data": {"n_train": 8, "n_test": 4, "seq_len": 6, "n_observed": N_OBS, "world": dict(WORLD)},
-        "train": {"steps": 2, "batch_size": 4, "warmup_steps": 0, "checkpoint_every": 1, "log_every": 1},
-        "extra": {"eval_episodes": 6, "figure_episodes": 2, "analysis_sequences": 2,
-                  "catch_predictor": {"n_episodes": 8, "n_test_episodes": 4, "steps": 2, "batch_size": 4,
-                                      "channels": [4, 4], "feature_dim": 8, "hidden_dim": 8,
-                                      "counterfactual_balls": 1, "ball_removed_fraction": 0.5},
-                  "policy": {"n_starts": 4, "steps": 2, "batch_size": 2, "eval_every": 1,
-                             "channels": [4, 4], "feature_dim": 8, "hidden_dim": 8}},
-        "neural_field": {"model": {"kwargs": {"channels": 4}}, "train": {"grad_clip": 0.02}},
-    }}
-
-
-def tiny_config(model, overrides=()):
-    return resolve(tiny_preset(), "catching", "arm", model, 0, list(overrides))
-
-
-@pytest.fixture
-def cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("NFWM_CACHE", str(tmp_path / "cache"))
-
-
-@pytest.fixture(scope="module")
-def finished_runs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("runs")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("NFWM_CACHE", str(root / "cache"))
-    try:
-        out = {m: (root / m, catching.run(tiny_config(m), root / m, progress=False))
-               for m in ("neural_field", "physics")}
-        # The paper's physics baseline: a catch predictor trained on real frames scores the episodes.
-        cfg = tiny_config("physics", ['extra.physics_scorer="catch_predictor"'])
-        out["physics_cp"] = (root / "physics_cp", catching.run(cfg, root / "physics_cp", progress=False))
-    finally:
-        mp.undo()
-    return out
-
-
-@pytest.mark.parametrize("key", ["neural_field", "physics", "physics_cp"])
-def test_run_writes_metrics_and_rollouts(finished_runs, key):
-    run_dir, result = finished_runs[key]
-    model = key.split("_cp")[0]
-    soft = key == "physics"  # the physics baseline's default scorer: the soft catch score, no catch predictor
-    metrics = json.loads((run_dir / "metrics.json").read_text())
-    assert metrics["catch_rate"] == result["catch_rate"]
-    assert 0.0 <= metrics["catch_rate"] <= 1.0 and metrics["n_episodes"] == 6
-    assert metrics["n_caught"] == round(metrics["catch_rate"] * 6)
-    assert metrics["config"]["model"]["name"] == model
-    curve = metrics["policy"]["curve"]
-    assert curve["eval_step"] == [0, 1, 2] and len(curve["real_catch_rate"]) == 3
-    assert len(curve["catch_value"]) == 2  # one metrics.jsonl line per step (log_every = 1)
-    assert set(metrics["wall_time_s"]) >= {"policy", "deploy"}
-    stages = ["policy"] + ([] if soft else ["catch_predictor"]) + (["world_model"] if model != "physics" else [])
-    assert soft == (metrics["catch_predictor"] is None)
-    assert metrics["policy"]["scorer"] == ("soft_catch" if soft else "catch_predictor")
-    if key == "physics_cp":
-        assert metrics["catch_predictor"]["reads"] == "real frames"
-        assert 0.0 <= metrics["catch_predictor"]["test"]["accuracy"] <= 1.0
-    for stage in stages:
-        assert checkpoint.read(run_dir / stage / "checkpoint.pt")["complete"]
-        assert read_jsonl(run_dir / stage / "metrics.jsonl")
-    assert (model == "physics") == (metrics["world_model"] is None)
-    with np.load(run_dir / "rollouts.npz") as z:
-        H, W = WORLD["height"], WORLD["width"]
-        assert z["deploy_positions"].shape == (2, WORLD["episode_steps"], 2, 2)
-        assert z["deploy_caught_all"].shape == (6,)
-        assert z["masks"].shape == (2, 6, 2, H, W) and z["motors"].shape == (2, 6, 4)
-        if model == "neural_field":
-            assert z["preds"].shape == (2, 5, H, W)
-            assert z["motor_channels"].shape == (2, 5, 4, H, W)
-            assert np.isfinite(metrics["world_model"]["test_blind_mse"])
-        else:
-            assert "preds" not in z
-    # metrics.json is written last: its presence means the run is complete.
-    newest = max(p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file() and p.name != "metrics.json")
-    assert (run_dir / "metrics.json").stat().st_mtime_ns >= newest
-
-
-def test_every_policy_faces_the_same_evaluation_episodes(finished_runs):
-    (a, _), (b, _) = finished_runs["neural_field"], finished_runs["physics"]
-    with np.load(a / "rollouts.npz") as za, np.load(b / "rollouts.npz") as zb:
-        starts = za["eval_start_states"]
-        assert np.array_equal(starts, zb["eval_start_states"])
-    assert np.array_equal(starts, catching.evaluation_starts(make_world("arm", **WORLD), 6).numpy())
-
-
-def test_killed_after_stage_one_resumes_at_stage_two(tmp_path, cache, monkeypatch):
-    cfg, run_dir = tiny_config("neural_field"), tmp_path / "run"
-
-    class Killed(Exception):
-        pass
-
-    def killed(*args, **kwargs):
-        raise Killed("killed during stage 2")
-
-    monkeypatch.setattr(CatchPredictor, "stage_loss", killed)
-    with pytest.raises(Killed):
-        catching.run(cfg, run_dir, progress=False)
-    monkeypatch.undo()
-    wm = run_dir / "world_model"
-    assert checkpoint.read(wm / "checkpoint.pt")["complete"]
-    assert not (run_dir / "metrics.json").exists()
-    wm_bytes, wm_lines = (wm / "checkpoint.pt").read_bytes(), (wm / "metrics.jsonl").read_text()
-
-    fitted = []
-    real_fit = stages.fit
-    monkeypatch.setattr(stages, "fit", lambda model, scfg, stage_dir, *a, **k: fitted.append(Path(stage_dir).name)
-                        or real_fit(model, scfg, stage_dir, *a, **k))
-    catching.run(cfg, run_dir, progress=False)
-    assert fitted == ["catch_predictor", "policy"]  # stage 1 was not trained again
-    assert (wm / "checkpoint.pt").read_bytes() == wm_bytes and (wm / "metrics.jsonl").read_text() == wm_lines
-    assert (run_dir / "metrics.json").exists()
-
-    # A finished run reruns no stage at all.
-    fitted.clear()
-    catching.run(cfg, run_dir, progress=False)
-    assert fitted == []
-
-
 def test_auc_equals_mann_whitney_u_over_pairs():
     from scipy.stats import mannwhitneyu
 
@@ -429,7 +296,7 @@ def test_catch_targets_are_caught_by_t_or_the_soft_catch_trace():
         catching.settings(cfg)
 
 
-# ---- the catch predictor must look at the ball --------------------------------------------------
+# ---- the catch predictor must look at the ball ------------------------------------------------
 
 def test_counterfactual_and_ball_removed_replays_keep_the_motion_and_change_the_ball():
     world = make_world("arm", height=23, width=60, dt_s=0.02, episode_steps=24, substeps=1)
@@ -500,70 +367,6 @@ def test_action_diversity_is_zero_for_one_stereotyped_motion():
     assert catching.action_diversity(torch.rand(5, 10, 4), N_OBS) > 0.05
 
 
-def test_each_stage_trains_with_its_own_gradient_clip(finished_runs):
-    import tomllib
-
-    run_dir, _ = finished_runs["neural_field"]
-    clip = {stage: tomllib.loads((run_dir / stage / "config.toml").read_text())["train"]["grad_clip"]
-            for stage in ("world_model", "catch_predictor", "policy")}
-    assert clip == {"world_model": 0.02, "catch_predictor": 1.0, "policy": 1.0}
-    cfg = tiny_config("neural_field", ["extra.catch_predictor.grad_clip=0.5", "extra.policy.grad_clip=0"])
-    s = catching.settings(cfg)
-    assert (s.catch_predictor.grad_clip, s.policy.grad_clip) == (0.5, 0.0)
-    with pytest.raises(NfwmError, match="extra.policy.grad_clip"):
-        catching.settings(tiny_config("neural_field", ["extra.policy.grad_clip=-1"]))
-
-
-@pytest.mark.parametrize("key", ["neural_field", "physics", "physics_cp"])
-def test_every_run_records_the_standing_diagnostics(finished_runs, key):
-    run_dir, _ = finished_runs[key]
-    d = json.loads((run_dir / "metrics.json").read_text())["diagnostics"]
-    assert d["action_diversity"]["policy"] >= 0 and d["action_diversity"]["babbling"] > 0
-    gap = d["imagined_vs_real"]
-    assert gap["step"] == [0, 1, 2] and len(gap["imagined_catch_prob"]) == 3
-    assert all(0.0 <= v <= 1.0 for v in gap["imagined_catch_prob"] + gap["real_catch_rate"])
-    assert gap["final_gap"] == pytest.approx(gap["imagined_catch_prob"][-1] - gap["real_catch_rate"][-1])
-    if key == "physics":
-        assert d["ball_probe"] is None
-    else:
-        probe = d["ball_probe"]
-        assert set(probe) >= {"final_prob_with_ball", "final_prob_without_ball", "value_with_ball", "value_without_ball"}
-    if key == "neural_field":
-        wm = d["world_model_error"]
-        assert wm["policy_episodes_blind_mse"] > 0 and wm["babbling_blind_mse"] > 0
-    else:
-        assert d["world_model_error"] is None
-
-
-def test_settings_can_be_chosen_on_validation_episodes(tmp_path, cache):
-    cfg = tiny_config("physics", [f"extra.eval_episodes_seed={catching.VALIDATION_EPISODES_SEED}",
-                                  "extra.policy.steps=1"])
-    out = catching.run(cfg, tmp_path / "val", progress=False)
-    assert out["eval_episodes_seed"] == catching.VALIDATION_EPISODES_SEED != EVAL_EPISODES_SEED
-    with np.load(tmp_path / "val" / "rollouts.npz") as z:
-        world = make_world("arm", **WORLD)
-        assert np.array_equal(z["eval_start_states"],
-                              catching.evaluation_starts(world, 6, catching.VALIDATION_EPISODES_SEED).numpy())
-
-
-def test_restarts_keep_the_policy_with_the_best_imagined_value(tmp_path, cache):
-    cfg = tiny_config("physics", ["extra.policy.restarts=3", "extra.policy.selection_starts=4"])
-    out = catching.run(cfg, tmp_path / "run", progress=False)
-    restarts = out["policy"]["restarts"]
-    assert [r["dir"] for r in restarts] == ["policy", "policy_restart1", "policy_restart2"]
-    values = [r["selection_value"] for r in restarts]
-    assert out["policy"]["chosen_restart"] == int(np.argmax(values))
-    for r in restarts:
-        assert checkpoint.read(tmp_path / "run" / r["dir"] / "checkpoint.pt")["complete"]
-    # Different initialisations, and the first restart is the policy a single-restart run trains.
-    states = [checkpoint.read(tmp_path / "run" / r["dir"] / "checkpoint.pt")["model_state"] for r in restarts]
-    assert not torch.equal(states[0]["policy.head.weight"], states[1]["policy.head.weight"])
-    single = catching.run(tiny_config("physics"), tmp_path / "single", progress=False)
-    one = checkpoint.read(tmp_path / "single" / "policy" / "checkpoint.pt")["model_state"]
-    assert torch.equal(one["policy.head.weight"], states[0]["policy.head.weight"])
-    assert single["policy"]["chosen_restart"] == 0
-
-
 def test_log_soft_catch_score_is_the_log_of_the_score_and_keeps_its_gradient_far_away():
     world = make_world("arm", height=23, width=60, dt_s=0.02, episode_steps=24, substeps=1, soft_catch_sigma_m=0.1)
     r = catching.exploratory_episodes(world, 32, seed=4, n_observed=N_OBS, s=catching.CatchPredictorSettings())
@@ -629,50 +432,3 @@ def test_a_leaky_encoder_still_passes_a_gradient_when_every_unit_is_pushed_below
     assert isinstance(Policy(world.frame_shape, **SMALL, negative_slope=0.1).encoder.convs[1], torch.nn.LeakyReLU)
     with pytest.raises(NfwmError, match="negative_slope"):
         catching.settings(tiny_config("physics", ["extra.policy.negative_slope=1.5"]))
-
-
-def test_physics_predictor_is_the_papers_physics_baseline_scored_by_a_predictor_on_real_frames(tmp_path, cache):
-    out = catching.run(tiny_config("physics_predictor"), tmp_path / "run", progress=False)
-    assert out["policy"]["scorer"] == "catch_predictor" and out["world_model"] is None
-    assert out["catch_predictor"]["reads"] == "real frames"
-    assert out["diagnostics"]["ball_probe"] is not None and out["diagnostics"]["world_model_error"] is None
-
-
-def test_a_catch_predictor_under_min_auc_is_trained_again_and_the_best_kept(tmp_path, cache, monkeypatch):
-    # The held-out AUC of each trained predictor, in training order (the tiny episodes hold too
-    # few catches for a real one): 0.5 and 0.6 are under min_auc, 0.9 is not.
-    scripted = iter([0.5, 0.5, 0.6, 0.6, 0.9, 0.9])
-    real = predictor_stage.catch_accuracy
-
-    def fake(*args, **kwargs):
-        out = real(*args, **kwargs)
-        return {**out, "final_auc": next(scripted, 0.9)}
-
-    monkeypatch.setattr(predictor_stage, "catch_accuracy", fake)
-    cfg = tiny_config("physics_predictor", ["extra.catch_predictor.retries=3", "extra.catch_predictor.min_auc=0.75",
-                                            "extra.catch_predictor.max_probe_ratio=1e9", "extra.catch_predictor.steps=1"])
-    out = catching.run(cfg, tmp_path / "run", progress=False)
-    cp = out["catch_predictor"]
-    assert [a["dir"] for a in cp["attempts"]] == ["catch_predictor", "catch_predictor_retry1", "catch_predictor_retry2"]
-    assert cp["chosen_attempt"] == 2 and cp["test"]["final_auc"] == 0.9
-    assert not (tmp_path / "run" / "catch_predictor_retry3").exists()
-    weights = [checkpoint.read(tmp_path / "run" / a["dir"] / "checkpoint.pt")["model_state"]["head.weight"]
-               for a in cp["attempts"]]
-    assert not torch.equal(weights[0], weights[1])  # another initialisation each time
-
-
-def test_a_catch_predictor_that_scores_the_motion_not_the_ball_is_trained_again(tmp_path, cache, monkeypatch):
-    # The held-out ball probe of each trained predictor, in order: the first scores the motion
-    # with the ball removed as highly as with it (ratio 1), the second does not.
-    ratios = iter([1.0, 0.01])
-    real = diagnostics.ball_probe
-
-    def fake(*args, **kwargs):
-        return {**real(*args, **kwargs), "final_prob_ratio": next(ratios, 0.01)}
-
-    monkeypatch.setattr(diagnostics, "ball_probe", fake)
-    cfg = tiny_config("physics_predictor", ["extra.catch_predictor.retries=2", "extra.catch_predictor.min_auc=0",
-                                            "extra.catch_predictor.max_probe_ratio=0.1",
-                                            "extra.catch_predictor.steps=1"])
-    cp = catching.run(cfg, tmp_path / "run", progress=False)["catch_predictor"]
-    assert [a["probe_ratio"] for a in cp["attempts"]] == [1.0, 0.01] and cp["chosen_attempt"] == 1
