@@ -20,6 +20,8 @@ SWEEP_LOG = "sweep.jsonl"
 """The sweep's record of every job it started and how it ended, in the runs directory."""
 SWEEP_LOG_LOCK = ".sweep.lock"
 """The lock that serialises appends to the sweep log, in the runs directory."""
+SUBMITIT_DIR = ".submitit"
+"""Where the Slurm executor keeps submitit's job scripts, pickles and Slurm logs by default."""
 
 
 def run_key(experiment: str, world: str, model: str, seed: int) -> str:

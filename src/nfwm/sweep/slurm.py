@@ -19,6 +19,7 @@ from pathlib import Path
 
 from ..experiments import is_finished
 from ..io import NfwmError
+from ..runs import SUBMITIT_DIR
 from .grid import RunSpec, _describe
 from .jobs import INTERRUPTED, _Context, _end, _is_locked, _Running, _start, _try_lock
 
@@ -166,7 +167,7 @@ class SlurmRun:
 def _slurm_executor(ctx: _Context, opts: SlurmOptions, jobs: int | None):
     """A submitit SlurmExecutor whose jobs are sized by opts, at most `jobs` of them running at once."""
     submitit = _submitit()
-    folder = Path(opts.folder) if opts.folder else Path(ctx.runs_dir) / ".submitit"
+    folder = Path(opts.folder) if opts.folder else Path(ctx.runs_dir) / SUBMITIT_DIR
     try:
         executor = submitit.SlurmExecutor(folder=folder / "%j", max_num_timeout=opts.max_timeouts)
     except RuntimeError as exc:  # no srun on this machine
