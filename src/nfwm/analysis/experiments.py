@@ -35,8 +35,11 @@ EXPECTED = {
 BOOT_SEED = 0
 """Seed of every bootstrap in the report: the same runs always give the same intervals."""
 N_BOOT = 10_000
+"""Bootstrap resamples of every interval unless `nfwm report --n-boot` says otherwise."""
 PREDICTION_WORLDS = ("ballistic", "puck")
+"""The worlds of Experiment 1, in the report's order."""
 REFERENCES = ("empty_frame", "last_observed")
+"""The trivial references of a blind prediction (metrics.json "references")."""
 
 
 # --------------------------------------------------------------------------- statistics
@@ -66,6 +69,7 @@ def catching_diagnostics(metrics_by: dict) -> dict:
 
 
 def finite(x) -> bool:
+    """Whether x is a finite int or float (None, NaN, inf and non-numbers are not)."""
     return x is not None and isinstance(x, (int, float)) and math.isfinite(x)
 
 
