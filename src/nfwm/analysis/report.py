@@ -206,7 +206,7 @@ def write_report(runs_dir: str | Path, out_dir: str | Path | None = None, *, fig
     a = analyse(runs_dir, n_boot=n_boot, seeds=seeds)
     written, fig_notes = [], []
     if figures:
-        from . import figures as figs
+        from . import figures as figs  # here, so that matplotlib loads only when figures are drawn
 
         written = figs.write_figures(runs_dir, out / "figures", notes=fig_notes, body_schema_maps=a["figure6"])
     fig_info = {"written": [str(p.relative_to(out)) for p in written], "notes": fig_notes}
