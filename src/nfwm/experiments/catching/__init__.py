@@ -25,11 +25,11 @@ uses that seed); catch rate = caught / eval_episodes. The real catch rate is als
 at the start and at every `policy.eval_every` steps of policy training (the paper's Fig. 4).
 
 Episode protocol (training, data and deployment alike): `world.params.episode_steps`
-states; for t < n_observed - 1 the command is the fixed `HOLD` posture command, after
+states; for t < n_observed - 1 the command is the fixed posture command `hold_command`, after
 that the controller's. So the n_observed frames a world model observes never depend on
 the policy being trained.
 
-Settings (`cfg.extra`, checked here; defaults in the dataclasses below):
+Settings (`cfg.extra`, checked and with their defaults in `settings`):
 
     eval_episodes, figure_episodes, analysis_sequences, physics_scorer
     [extra.catch_predictor]  n_episodes, n_test_episodes, steps, batch_size, lr, ... and the

@@ -23,6 +23,7 @@ def hold_command(params: arm.ArmParams) -> Tensor:
     r = arm.equilibrium_to_command(rest + arm.gravity_torque(rest, params) / k, params)[0]  # (2,)
     return torch.tensor([0.5, float(r[0]), 0.5, float(r[1])])
 
+
 def with_hold(controller, hold: Tensor, n_observed: int):
     """The controller, with the hold command for t < n_observed - 1 (the protocol's start)."""
 
@@ -32,6 +33,7 @@ def with_hold(controller, hold: Tensor, n_observed: int):
         return controller(t, frame, state)
 
     return wrapped
+
 
 class ExploratoryController:
     """The mix of behaviours that makes catches (and near misses) occur in the catch predictor's data.
@@ -72,6 +74,7 @@ class ExploratoryController:
         choices = torch.stack([self.babble[:, t], scripted, offset, self.held], dim=1)  # (B, 4 modes, 4)
         return choices[torch.arange(len(state)), self.mode]  # (B, 4)
 
+
 def exploratory_episodes(world: World, n: int, seed: int, n_observed: int, s: CatchPredictorSettings) -> Rollout:
     """n real episodes of `episode_steps` states under the exploratory mix (labels in .caught)."""
     gen = torch.Generator().manual_seed(int(seed))
@@ -98,11 +101,13 @@ def replay(world: World, rollout: Rollout, ball: Tensor) -> Rollout:
     state[:, arm.CAUGHT] = 0.0
     return world.simulate(len(state), rollout.states.shape[1], torch.Generator(), actions=rollout.motors, state=state)
 
+
 def without_ball(world: World, rollout: Rollout) -> Rollout:
     """The same arm motion with the ball out of the scene (label 0 at every step)."""
     ball = rollout.states[:, 0, arm.BALL_X:arm.BALL_VY + 1].clone()  # (N, 4)
     ball[:, 0], ball[:, 2] = BALL_REMOVED_X_M, 0.0
     return replay(world, rollout, ball)
+
 
 def predictor_episodes(world: World, n: int, seed: int, n_observed: int, s: CatchPredictorSettings) -> Rollout:
     """The catch predictor's real episodes: n exploratory episodes, then `counterfactual_balls`
@@ -119,9 +124,11 @@ def predictor_episodes(world: World, n: int, seed: int, n_observed: int, s: Catc
         parts.append(without_ball(world, episodes[torch.arange(n_removed) % n]))
     return datasets.cat_rollouts(parts)
 
+
 def episode_starts(world: World, n: int, seed: int, n_observed: int) -> "EpisodeStarts":
     """The first n_observed + 1 real frames and states of n episodes under the hold command."""
     return starts_of(world, world.initial_state(n, torch.Generator().manual_seed(int(seed))), n_observed)
+
 
 def starts_of(world: World, starts: Tensor, n_observed: int) -> "EpisodeStarts":
     """The first n_observed + 1 real frames and states from start states (N, S) under the hold command."""
@@ -129,10 +136,12 @@ def starts_of(world: World, starts: Tensor, n_observed: int) -> "EpisodeStarts":
     r = world.simulate(len(starts), n_observed + 1, torch.Generator(), actions=hold, state=starts)
     return EpisodeStarts(frames=r.frames, states=r.states)
 
+
 def evaluation_starts(world: World, n: int, seed: int = datasets.EVAL_EPISODES_SEED) -> Tensor:
     """(n, S) start states of the evaluation episodes: the first draw of a generator seeded `seed`,
     the same for every model, seed and policy (and as bench/calibrate_catching.py draws them)."""
     return world.initial_state(n, torch.Generator().manual_seed(int(seed)))
+
 
 @torch.no_grad()
 def deploy(world: World, controller, starts: Tensor) -> Rollout:
@@ -145,9 +154,11 @@ def deploy(world: World, controller, starts: Tensor) -> Rollout:
         parts.append(world.simulate(len(s), world.params.episode_steps, torch.Generator(), actions=controller, state=s))
     return datasets.cat_rollouts(parts)
 
+
 def catch_rate(rollout: Rollout) -> float:
     """Fraction of episodes whose ball was caught by the last state."""
     return float(rollout.caught[:, -1].float().mean())
+
 
 def catch_targets(world: World, rollout: Rollout, target: str, sigma_m: float = 0.0,
                   catch_weight: float = 0.0) -> Tensor:
@@ -159,6 +170,7 @@ def catch_targets(world: World, rollout: Rollout, target: str, sigma_m: float = 
         params = dataclasses.replace(world.params, soft_catch_sigma_m=sigma_m) if sigma_m > 0 else world.params
         return (1 - catch_weight) * arm.soft_catch_trace(rollout.states, params) + catch_weight * caught
     return caught
+
 
 @dataclass
 class LabelledViews:
@@ -175,6 +187,7 @@ class LabelledViews:
     def motors(self) -> Tensor:
         return self.labels[..., None]  # (N, T, 1): fit's per-step side array carries the labels
 
+
 @dataclass
 class EpisodeStarts:
     """The policy's data: real episode starts, in the (frames, motors) shape `fit` batches."""
@@ -188,6 +201,7 @@ class EpisodeStarts:
     @property
     def motors(self) -> Tensor:
         return self.states  # fit's per-step side array carries the true states
+
 
 @torch.no_grad()
 def views_of(world_model, rollout: Rollout, n_observed: int, device) -> Tensor:

@@ -19,6 +19,7 @@ def blind_mse(world_model, rollout: Rollout, n_observed: int, device) -> float:
     blind = views_of(world_model, rollout, n_observed, device)[:, n_observed:]  # (N, T - n_obs, 1, H, W)
     return float(((blind - rollout.frames[:, n_observed:]) ** 2).mean())
 
+
 @torch.no_grad()
 def ball_probe(predictor: CatchPredictor, world: World, world_model, episodes: Rollout, n_observed: int,
                device) -> dict:
@@ -40,10 +41,12 @@ def ball_probe(predictor: CatchPredictor, world: World, world_model, episodes: R
     out["final_prob_ratio"] = out["final_prob_without_ball"] / max(out["final_prob_with_ball"], 1e-12)
     return out
 
+
 def action_diversity(motors: Tensor, n_observed: int) -> float:
     """Std across episodes of the commands (N, T, 4), over the steps a controller drives, averaged over steps
     and commands: near 0 when one stereotyped motion serves every ball."""
     return float(motors[:, n_observed - 1:-1].std(dim=0).mean())
+
 
 def policy_diagnostics(world: World, world_model, predictor, deployed: Rollout, babbling: Rollout, n_observed: int,
                        device, babbling_blind_mse: Optional[float] = None) -> dict:
@@ -86,6 +89,7 @@ def _predict_with_states(world_model, test: Rollout, n_obs: int, device):
         if field:
             states.append(st[:, :, :world_model.motor_dim].cpu())
     return torch.cat(preds), (torch.cat(states) if field else None)
+
 
 def rollout_arrays(test: Rollout, world_model, n_obs: int, s: CatchingSettings, deployed: Rollout, device) -> dict:
     k, e = min(s.analysis_sequences, len(test.frames)), s.figure_episodes

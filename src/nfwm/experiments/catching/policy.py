@@ -20,6 +20,7 @@ from .stages import final_loss, run_stage, stage_config
 
 
 def policy_kwargs(ps: PolicySettings) -> dict:
+    """The `Policy` constructor arguments of the settings (the optional ones only where they are set)."""
     kwargs = dict(channels=list(ps.channels), feature_dim=ps.feature_dim, hidden_dim=ps.hidden_dim)
     if ps.frame_skip:
         kwargs["frame_skip"] = True
@@ -53,6 +54,7 @@ def imagined_catch_prob(trainer: PolicyTrainer, starts: "EpisodeStarts", n_obser
             final = torch.sigmoid(trainer.catch_predictor(out["views"])[:, -1])  # (b,)
         total += float(final.float().sum())
     return total / len(starts.frames)
+
 
 def policy_stage(cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, scorer, starts, run_dir: Path,
                   device, progress):

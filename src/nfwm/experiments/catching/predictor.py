@@ -41,6 +41,7 @@ def auc(scores: Tensor, positive: Tensor) -> float:
     above = (pos[:, None] > neg[None, :]).float() + 0.5 * (pos[:, None] == neg[None, :]).float()  # (P, N)
     return float(above.mean())
 
+
 @torch.no_grad()
 def catch_accuracy(predictor: CatchPredictor, views: Tensor, caught: Tensor, targets: Tensor, device) -> dict:
     """Held-out quality of the catch predictor against the real caught-by-t labels `caught` (N, T):
@@ -61,6 +62,7 @@ def catch_accuracy(predictor: CatchPredictor, views: Tensor, caught: Tensor, tar
             "final_balanced_accuracy": 0.5 * (recall(True) + recall(False)),
             "final_auc": auc(logits[:, -1], final_true),
             "bce": float(torch.nn.functional.binary_cross_entropy_with_logits(logits, targets.float()))}
+
 
 def catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, device, progress):
     """Stage 2: train (or load) the catch predictor; returns it frozen, its metrics and two wall times.
@@ -123,6 +125,7 @@ def catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, dev
            "test_catch_fraction": catch_rate(test), "train_data": read_json(cp_dir / "data.json"),
            "reads": "real frames" if physics else "world-model reconstructions", "train": log}
     return predictor, out, t_test, time.perf_counter() - t0
+
 
 def _labelled(world, n, seed, n_obs, cs, world_model, device):
     rollout = exploratory_episodes(world, n, seed, n_obs, cs)

@@ -10,14 +10,10 @@ from ...config import RunConfig, parse_dataclass
 from ...io import NfwmError
 
 PHYSICS = "physics"
-
 # The paper's own physics baseline: the true simulator, scored by a catch predictor on real frames.
 PHYSICS_PREDICTOR = "physics_predictor"
-
 PHYSICS_MODELS = (PHYSICS, PHYSICS_PREDICTOR)
-
 WORLD_MODELS = ("neural_field", "vae_lstm", "conv_lstm")
-
 # The catch predictor's held-out episodes: a fixed seed beside nfwm.data's held-out ones, which
 # no training set reaches (those use derive_seed of the run's small seed).
 CATCH_TEST_SEED = datasets.TEST_SEED + 17
@@ -87,6 +83,7 @@ class CatchPredictorSettings:
     scripted_delay_max_s: float = 0.1
     """A scripted episode holds a random command for a time uniform in [0, this] seconds first."""
 
+
 @dataclass
 class PolicySettings:
     """Stage 3: the policy and its training inside the frozen simulator."""
@@ -129,6 +126,7 @@ class PolicySettings:
     negative_slope: float = 0.0
     """Leaky ReLUs of this slope in its frame encoder (0 = ReLU): no layer of it can die."""
 
+
 @dataclass
 class CatchingSettings:
     """Everything of Experiment 2 beyond the world model's RunConfig (cfg.extra)."""
@@ -149,6 +147,7 @@ class CatchingSettings:
     """Stage 2."""
     policy: PolicySettings = field(default_factory=PolicySettings)
     """Stage 3."""
+
 
 def settings(cfg: RunConfig) -> CatchingSettings:
     """The checked settings of a catching run (cfg.extra)."""
@@ -210,7 +209,9 @@ def settings(cfg: RunConfig) -> CatchingSettings:
         raise NfwmError(f"extra.figure_episodes={s.figure_episodes} must be <= eval_episodes ({s.eval_episodes})")
     return s
 
+
 def check_config(cfg: RunConfig) -> CatchingSettings:
+    """The checked settings of a catching run, after its world and model are checked to be ones it runs."""
     if cfg.world != "arm":
         raise NfwmError(f"the catching experiment runs on the arm world, got world={cfg.world!r}")
     if cfg.model.name not in WORLD_MODELS + PHYSICS_MODELS:

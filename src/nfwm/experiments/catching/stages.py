@@ -38,9 +38,11 @@ def stage_config(cfg: RunConfig, name: str, kwargs: dict, *, steps: int, batch_s
                               extra={**extra, "upstream_config_hash": upstream})
     return validate(out)
 
+
 def world_model_config(cfg: RunConfig) -> RunConfig:
     """Stage 1's config: the run's, without the settings of the later stages."""
     return dataclasses.replace(cfg, extra={})
+
 
 def completed(model: torch.nn.Module, scfg: RunConfig, stage_dir: Path, device) -> Optional[dict]:
     """The summary of a stage whose checkpoint says it is complete (its weights loaded into model), else None."""
@@ -55,6 +57,7 @@ def completed(model: torch.nn.Module, scfg: RunConfig, stage_dir: Path, device) 
     model.load_state_dict(payload["model_state"])
     model.to(device)
     return {**payload["summary"], "resumed": True, "skipped": True}
+
 
 def run_stage(model, scfg: RunConfig, stage_dir: Path, make_data, device, eval_fn=None, progress=True) -> dict:
     """fit one stage, unless its checkpoint says it is complete (then its data is never built)."""
@@ -106,6 +109,7 @@ def timed(fn):
 
 
 def read_json(path: Path) -> Optional[dict]:
+    """The JSON file's content, or None where there is no file."""
     return json.loads(path.read_text()) if path.exists() else None
 
 
