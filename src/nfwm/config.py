@@ -215,8 +215,7 @@ def parse_dataclass(cls, table, prefix: str, source: str = "", finite: bool = Tr
     """An instance of the settings dataclass `cls` from a table (an experiment's `extra`), nested settings
     dataclasses included; every key and type checked as `check_fields` does, floats finite by default."""
     if not isinstance(table, dict):
-        where = f"{source}: " if source else ""
-        raise NfwmError(f"{where}{prefix} must be a table, got {_describe(table)}")
+        raise NfwmError(f"{f'{source}: ' if source else ''}{prefix} must be a table, got {_describe(table)}")
     return cls(**check_fields(cls, table, prefix, source, finite=finite))
 
 
@@ -265,7 +264,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check_min("data.seq_len", d.seq_len, 2)
     _check_min("data.n_observed", d.n_observed)
     if d.n_observed >= d.seq_len:
-        raise NfwmError(f"data.n_observed={d.n_observed} is out of range: must be < data.seq_len ({d.seq_len}) so some steps are blind")
+        raise NfwmError(f"data.n_observed={d.n_observed} is out of range: must be < data.seq_len ({d.seq_len}) "
+                        "so some steps are blind")
     _check_min("train.steps", t.steps)
     _check_min("train.batch_size", t.batch_size)
     if t.batch_size > d.n_train:
@@ -322,7 +322,8 @@ def load_preset(name_or_path: str | Path) -> dict:
             data = Path(text).read_bytes()
     except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
         what = "no shipped preset" if is_name else "no preset file"
-        raise NfwmError(f"{what} {text!r}: use one of {', '.join(shipped_presets())} or the path of a .toml file") from None
+        raise NfwmError(f"{what} {text!r}: use one of {', '.join(shipped_presets())} "
+                        "or the path of a .toml file") from None
     try:
         return tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
@@ -382,7 +383,8 @@ def resolve(preset: str | Path | dict, experiment: str, world: str, model: str, 
         raise NfwmError(f"unknown experiment {experiment!r} (allowed: {', '.join(EXPERIMENTS)})")
     for what, value in (("world", world), ("model", model)):
         if not isinstance(value, str) or value in SECTIONS or not re.fullmatch(r"[A-Za-z0-9_\-]+", value):
-            raise NfwmError(f"{what}={value!r} is invalid: must be a name of letters, digits, _ or - other than {', '.join(SECTIONS)}")
+            raise NfwmError(f"{what}={value!r} is invalid: must be a name of letters, digits, _ or - "
+                            f"other than {', '.join(SECTIONS)}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise NfwmError(f"seed={seed!r} is invalid: must be an integer >= 0")
     if isinstance(preset, dict):
@@ -408,7 +410,8 @@ def resolve(preset: str | Path | dict, experiment: str, world: str, model: str, 
     for text in overrides:
         layer = parse_override(text)
         root, value = next(iter(layer.items()))
-        if root in ("experiment", "world", "seed", "preset") or (root == "model" and (not isinstance(value, dict) or "name" in value)):
+        if root in ("experiment", "world", "seed", "preset") or \
+                (root == "model" and (not isinstance(value, dict) or "name" in value)):
             raise NfwmError(f"override {text!r}: the experiment, world, model and seed are chosen by their own "
                             f"arguments, not by overrides (overrides set data.*, train.*, model.kwargs.*, extra.*)")
         merged = _merge(merged, _check_layer(layer, f"override {text!r}"))

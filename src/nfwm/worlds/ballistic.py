@@ -110,7 +110,8 @@ def initial_state(params: BallisticParams, batch: int, generator: torch.Generato
             lo + u[:, 0] * (params.width - 1 - 2 * lo),
             lo + u[:, 1] * (params.height - 1 - 2 * lo),
             (2 * u[:, 2] - 1) * params.max_speed_x_px_per_step,
-            params.min_speed_y_px_per_step + u[:, 3] * (params.max_speed_y_px_per_step - params.min_speed_y_px_per_step),
+            params.min_speed_y_px_per_step
+            + u[:, 3] * (params.max_speed_y_px_per_step - params.min_speed_y_px_per_step),
         ], dim=-1)
         keep = cand[in_view(cand, params)]
         accepted.append(keep)

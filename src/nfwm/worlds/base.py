@@ -34,22 +34,26 @@ def check(condition: bool, name: str, value, allowed: str) -> None:
         raise ParamError(f"world parameter {name}={value!r} is invalid: must be {allowed}")
 
 
-def check_positive_int(params, *names: str) -> None:
+def _check_each(params, names, ok: Callable[[object], bool], allowed: str) -> None:
     for name in names:
         value = getattr(params, name)
-        check(isinstance(value, int) and value > 0, name, value, "an integer > 0")
+        check(ok(value), name, value, allowed)
+
+
+def _finite(value) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
+
+
+def check_positive_int(params, *names: str) -> None:
+    _check_each(params, names, lambda v: isinstance(v, int) and v > 0, "an integer > 0")
 
 
 def check_positive(params, *names: str) -> None:
-    for name in names:
-        value = getattr(params, name)
-        check(isinstance(value, (int, float)) and math.isfinite(value) and value > 0, name, value, "a finite number > 0")
+    _check_each(params, names, lambda v: _finite(v) and v > 0, "a finite number > 0")
 
 
 def check_nonnegative(params, *names: str) -> None:
-    for name in names:
-        value = getattr(params, name)
-        check(isinstance(value, (int, float)) and math.isfinite(value) and value >= 0, name, value, "a finite number >= 0")
+    _check_each(params, names, lambda v: _finite(v) and v >= 0, "a finite number >= 0")
 
 
 @dataclass
@@ -65,7 +69,8 @@ class Rollout:
     caught: Optional[Tensor] = None  # (B, T) bool, the catch event has happened by step t (arm only)
 
     def to(self, device) -> "Rollout":
-        return Rollout(**{f.name: (None if (v := getattr(self, f.name)) is None else v.to(device)) for f in fields(self)})
+        return Rollout(**{f.name: (None if (v := getattr(self, f.name)) is None else v.to(device))
+                          for f in fields(self)})
 
     def __getitem__(self, index) -> "Rollout":
         return Rollout(**{f.name: (None if (v := getattr(self, f.name)) is None else v[index]) for f in fields(self)})
@@ -145,7 +150,8 @@ class World:
             elif actions is not None:
                 action = actions[:, t]  # (B, M)
             else:
-                raise ValueError(f"world {self.name!r} needs actions: a (B, T, {self.action_dim}) tensor or a controller")
+                raise ValueError(f"world {self.name!r} needs actions: a (B, T, {self.action_dim}) tensor "
+                                 "or a controller")
             if action is not None:
                 motors.append(action)
             if t + 1 < steps:
