@@ -5,9 +5,7 @@
 
 Reads every `RUNS/prediction/WORLD/MODEL/seedK/world_model/metrics.jsonl`: the runs log
 the blind MSE on the first 64 test sequences every `train.eval_every` steps (`eval`)
-beside the training wall time so far (`wall_s`, which includes those evaluations; for
-seeds trained as one batch, `sweep.batch_seeds`, it is each seed's share of the batch's
-elapsed time, elapsed / K, which is what the seed cost). For
+beside the training wall time so far (`wall_s`, which includes those evaluations). For
 each target, the first logged time at which a run's MSE is below it (or null). The
 logged MSE is on the 64-sequence probe, so a run can cross a target there that its final
 full-test MSE does not, and the times have the resolution of eval_every (100 steps at
