@@ -23,7 +23,7 @@ from torch import nn
 from nfwm import checkpoint
 from nfwm.config import from_dict
 from nfwm.io import NfwmError, read_jsonl
-from nfwm import training
+from nfwm import precision, training
 from nfwm.config import config_hash
 from nfwm.training import (
     BatchSampler,
@@ -335,9 +335,9 @@ def test_resume_ignores_execution_settings(tmp_path_factory, ref_default):
 
 def test_auto_precision_takes_bfloat16_only_on_a_cpu_with_amx(monkeypatch):
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
-    monkeypatch.setattr(training, "cpu_has_amx", lambda: True)
+    monkeypatch.setattr(precision, "cpu_has_amx", lambda: True)
     assert resolve_precision("auto", cpu) == "bfloat16" and resolve_precision("auto", cuda) == "float32"
-    monkeypatch.setattr(training, "cpu_has_amx", lambda: False)
+    monkeypatch.setattr(precision, "cpu_has_amx", lambda: False)
     assert resolve_precision("auto", cpu) == "float32"
     assert [resolve_precision(p, d) for p in ("float32", "bfloat16") for d in (cpu, cuda)] == \
         ["float32", "float32", "bfloat16", "bfloat16"]
@@ -377,7 +377,7 @@ def test_bfloat16_training_keeps_float32_weights_and_records_its_precision(tmp_p
 
 
 def test_a_resumed_run_keeps_the_precision_it_began_with(tmp_path_factory, monkeypatch):
-    monkeypatch.setattr(training, "cpu_has_amx", lambda: True)
+    monkeypatch.setattr(precision, "cpu_has_amx", lambda: True)
     ref_dir = tmp_path_factory.mktemp("bf16_reference")
     reference_model = make_model()
     fit(reference_model, tiny_cfg(precision="bfloat16"), ref_dir, make_data(), progress=False)
@@ -387,7 +387,7 @@ def test_a_resumed_run_keeps_the_precision_it_began_with(tmp_path_factory, monke
     model.signal_at, model.signal_number = 12, signal.SIGUSR2
     with pytest.raises(TrainingInterrupted):
         fit(model, tiny_cfg(precision="auto"), run, make_data(), progress=False)  # auto: bfloat16 here
-    monkeypatch.setattr(training, "cpu_has_amx", lambda: False)  # resumed where auto would mean float32
+    monkeypatch.setattr(precision, "cpu_has_amx", lambda: False)  # resumed where auto would mean float32
     resumed = make_model()
     with pytest.warns(UserWarning, match="began in bfloat16, which this CPU has no AMX for"):
         out = fit(resumed, tiny_cfg(precision="auto"), run, make_data(), progress=False)

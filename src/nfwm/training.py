@@ -30,7 +30,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import math
-import os
 import random
 import signal
 import threading
@@ -44,8 +43,10 @@ import torch
 from tqdm import tqdm
 
 from . import checkpoint
+from . import precision as _precision
 from .config import RunConfig, TrainConfig, config_hash, from_dict, save_config, to_dict
 from .io import NfwmError, append_jsonl, atomic_write_jsonl, file_lock, read_jsonl
+from .precision import autocast, cpu_has_amx, resolve_device, resolve_precision  # noqa: F401 (the training API)
 
 METRICS = "metrics.jsonl"
 CONFIG = "config.toml"
@@ -72,50 +73,7 @@ class TrainingInterrupted(Exception):
 
 
 # ---------------------------------------------------------------------------
-# Small pure pieces: device, seeds, schedules, the minibatch order.
-
-def resolve_device(name: str) -> torch.device:
-    """"auto" -> CUDA when available, else the CPU; "cuda" without CUDA is an error."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda":
-        if not torch.cuda.is_available():
-            raise NfwmError("train.device=\"cuda\" but torch sees no CUDA device: use train.device=auto or cpu")
-        return torch.device("cuda")
-    if name == "cpu":
-        return torch.device("cpu")
-    raise NfwmError(f"train.device={name!r} is invalid: must be one of 'auto', 'cpu', 'cuda'")
-
-
-def cpu_has_amx() -> bool:
-    """Whether this CPU has AMX tiles (Intel Sapphire Rapids and later) that oneDNN may use for bfloat16.
-
-    ONEDNN_MAX_CPU_ISA set to an instruction set below AMX (AVX2, AVX512_CORE_BF16, ...) caps
-    oneDNN there, and then this is False too: bfloat16 would be emulated, which is slower.
-    """
-    isa = os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper()
-    if isa and isa not in ("ALL", "DEFAULT") and "AMX" not in isa:
-        return False
-    try:
-        return bool(torch.cpu._is_amx_tile_supported())
-    except (AttributeError, RuntimeError):  # an older torch, or a CPU torch cannot query
-        return False
-
-
-def resolve_precision(name: str, device: torch.device) -> str:
-    """train.precision -> "float32" or "bfloat16" on `device`; "auto" takes bfloat16 only where it measured faster.
-
-    bench/precision.py, one thread, a training step of the quick preset's models: bfloat16 autocast
-    against float32 with AMX 2.8-3.5x faster for the fields; without AMX oneDNN emulates it,
-    0.6-0.7x (AVX512-BF16) to 0.07-0.09x (AVX2), so "auto" stays float32 there. CUDA:
-    unmeasured, float32.
-    """
-    if name == "auto":
-        return "bfloat16" if device.type == "cpu" and cpu_has_amx() else "float32"
-    if name in ("float32", "bfloat16"):
-        return name
-    raise NfwmError(f"train.precision={name!r} is invalid: must be one of 'auto', 'float32', 'bfloat16'")
-
+# Small pure pieces: seeds, schedules, the minibatch order.
 
 def _run_precision(name: str, device: torch.device, resumed: Optional[dict], checkpoint_path: Path) -> str:
     """The precision a run trains in: train.precision resolved when it begins (`resumed` None); on
@@ -124,15 +82,10 @@ def _run_precision(name: str, device: torch.device, resumed: Optional[dict], che
     if resumed is None:
         return resolve_precision(name, device)
     precision = resumed.get("precision", "float32")
-    if precision == "bfloat16" and device.type == "cpu" and not cpu_has_amx():
+    if precision == "bfloat16" and device.type == "cpu" and not _precision.cpu_has_amx():
         warnings.warn(f"{checkpoint_path} began in bfloat16, which this CPU has no AMX for: it goes on in bfloat16, "
                       f"emulated and several times slower (docs/training.md, \"Precision\")", stacklevel=4)
     return precision
-
-
-def autocast(device: torch.device, precision: str):
-    """The context a training step's forward runs in: bfloat16 autocast, or nothing for float32."""
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
 
 
 def derive_seed(seed: int, *tags: str) -> int:
@@ -407,6 +360,48 @@ def fit(model: torch.nn.Module, cfg: RunConfig, run_dir: str | Path, train_data,
     return {**summary, "resumed": state is not None}
 
 
+def _optimizer_step(model, opt, params, stage, x, m, n_obs, device, precision, t) -> tuple[float, float, dict]:
+    """One Adam step of `stage` on the batch x (B, T, C, H, W): its loss, gradient norm (before
+    clipping) and logs. A non-finite loss or norm is returned before the weights change."""
+    with autocast(device, precision):
+        loss, logs = model.stage_loss(stage, x, m, n_obs)
+    if not isinstance(loss, torch.Tensor) or loss.ndim != 0:
+        raise NfwmError(f"model.stage_loss({stage!r}) must return a scalar tensor loss")
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, t.grad_clip if t.grad_clip > 0 else math.inf)
+    loss_v, norm_v = torch.stack([loss.detach().float(), grad_norm.detach().float().to(loss.device)]).tolist()
+    if math.isfinite(loss_v) and math.isfinite(norm_v):
+        opt.step()
+    return loss_v, norm_v, logs
+
+
+def _diverged(loss_v: float, norm_v: float, stage: str, step: int, t: TrainConfig, ckpt_path: Path,
+              saved_at) -> NfwmError:
+    """The one-line error of a diverged step: what was not finite, what is kept, what to change."""
+    what = f"loss is {loss_v}" if not math.isfinite(loss_v) else f"gradient norm is {norm_v}"
+    kept = (f"the last good checkpoint {ckpt_path} (stage {saved_at[0]!r} step {saved_at[1]}) is kept"
+            if saved_at is not None else "no checkpoint had been written yet")
+    return NfwmError(f"training diverged: the {what} at stage {stage!r} step {step}; {kept}; "
+                     f"lower train.lr (now {t.lr:g}){' or set train.grad_clip' if t.grad_clip == 0 else ''} and rerun")
+
+
+def _begin_stage(model, stage: str, si: int, n_sequences: int, cfg: RunConfig, state: Optional[dict]):
+    """A stage's parameters, optimiser, sampler, step, log sums and wall time: fresh, or where the
+    checkpoint `state` left them if it stopped inside this stage."""
+    t = cfg.train
+    params = list(model.stage_parameters(stage))
+    if not params or not {id(p) for p in params} <= {id(p) for p in model.parameters()}:
+        raise NfwmError(f"model.stage_parameters({stage!r}) must be a non-empty list of the model's parameters")
+    opt = torch.optim.Adam(params, lr=t.lr)
+    sampler = BatchSampler(n_sequences, t.batch_size, derive_seed(cfg.seed, "batches", stage))
+    if state is None or state["stage_index"] != si:
+        return params, opt, sampler, 0, _Accum(), 0.0
+    opt.load_state_dict(state["optimizer_state"])
+    sampler.load_state_dict(state["sampler_state"])
+    return params, opt, sampler, state["step"], _Accum(state["log_accum"]), state["stage_wall_s"]
+
+
 def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, progress,
            ckpt_path, metrics_path, identity, cfg_dict, cfg_hash) -> dict:
     t, n_obs = cfg.train, cfg.data.n_observed
@@ -419,18 +414,9 @@ def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, pr
         saved_at = (state["stage"], state["step"])
     model.train()
     for si in range(first, len(stages)):
-        stage = stages[si]
-        params = list(model.stage_parameters(stage))
+        stage, last_eval = stages[si], None
+        params, opt, sampler, step, accum, stage_wall = _begin_stage(model, stage, si, len(frames), cfg, state)
         ids = {id(p) for p in params}
-        if not params or not ids <= {id(p) for p in model.parameters()}:
-            raise NfwmError(f"model.stage_parameters({stage!r}) must be a non-empty list of the model's parameters")
-        opt = torch.optim.Adam(params, lr=t.lr)
-        sampler = BatchSampler(len(frames), t.batch_size, derive_seed(cfg.seed, "batches", stage))
-        step, accum, stage_wall, last_eval = 0, _Accum(), 0.0, None
-        if state is not None and state["stage_index"] == si:
-            opt.load_state_dict(state["optimizer_state"])
-            sampler.load_state_dict(state["sampler_state"])
-            step, accum, stage_wall = state["step"], _Accum(state["log_accum"]), state["stage_wall_s"]
         # Freeze what this stage does not train: no gradients are computed for it at all.
         flags = {p: p.requires_grad for p in model.parameters()}
         for p in model.parameters():
@@ -448,22 +434,9 @@ def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, pr
                 idx = sampler.next()  # (B,)
                 x = frames[idx.to(device), : n_obs + horizon]  # (B, n_obs + horizon, C, H, W)
                 m = None if motors is None else motors[idx.to(device), : n_obs + horizon]  # (B, n_obs + horizon, M)
-                with autocast(device, precision):
-                    loss, logs = model.stage_loss(stage, x, m, n_obs)
-                if not isinstance(loss, torch.Tensor) or loss.ndim != 0:
-                    raise NfwmError(f"model.stage_loss({stage!r}) must return a scalar tensor loss")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(params, t.grad_clip if t.grad_clip > 0 else math.inf)
-                loss_v, norm_v = torch.stack([loss.detach().float(), grad_norm.detach().float().to(loss.device)]).tolist()
+                loss_v, norm_v, logs = _optimizer_step(model, opt, params, stage, x, m, n_obs, device, precision, t)
                 if not (math.isfinite(loss_v) and math.isfinite(norm_v)):
-                    what = f"loss is {loss_v}" if not math.isfinite(loss_v) else f"gradient norm is {norm_v}"
-                    kept = (f"the last good checkpoint {ckpt_path} (stage {saved_at[0]!r} step {saved_at[1]}) is kept"
-                            if saved_at is not None else "no checkpoint had been written yet")
-                    raise NfwmError(f"training diverged: the {what} at stage {stage!r} step {step + 1}; {kept}; "
-                                    f"lower train.lr (now {t.lr:g})"
-                                    f"{' or set train.grad_clip' if t.grad_clip == 0 else ''} and rerun")
-                opt.step()
+                    raise _diverged(loss_v, norm_v, stage, step + 1, t, ckpt_path, saved_at)
                 step += 1
                 accum.add({"loss": loss_v, "grad_norm": norm_v, **_as_float_logs(logs, f"stage {stage!r}")})
 

@@ -26,16 +26,15 @@ import torch
 
 from .. import data as datasets
 from ..analysis import metrics
+from ..analysis.metrics import TELEPORT_THRESHOLD_PX
 from ..config import RunConfig, to_toml
 from ..io import NfwmError, atomic_savez, atomic_write_json, atomic_write_text
 from ..models import build_model, count_parameters
 from ..training import fit, resolve_device
 
-# The 7x7 kernel's reach: a displacement over half the kernel width in one step cannot be
-# propagated by local lateral connections (the paper's teleport threshold).
-TELEPORT_THRESHOLD_PX = 3.0
 # Sequences whose full predictions are stored in rollouts.npz for the figures.
 FIGURE_SEQUENCES = 16
+# Sequences per forward pass when a whole test set is rolled out (also the catching runs').
 EVAL_BATCH = 64
 
 
