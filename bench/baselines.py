@@ -49,8 +49,8 @@ import time
 from pathlib import Path
 
 import torch
-from _common import cpu_model, sync
 
+from _common import cpu_model, sync
 from nfwm.analysis.metrics import trivial_references
 from nfwm.config import resolve
 from nfwm.data import TEST_SEED, dataset
@@ -66,7 +66,8 @@ WORLD = "ballistic"
 
 
 def run_config(model_name: str, args):
-    """The RunConfig of `nfwm train --experiment prediction --world ballistic --model M --preset P`, plus our overrides."""
+    """The RunConfig of `nfwm train --experiment prediction --world ballistic --model M --preset P`, plus
+    our overrides."""
     overrides = [f"train.threads={args.threads}", f"train.device={args.device}", f"train.eval_every={args.eval_every}",
                  "train.checkpoint_every=0"] + ([f"train.precision={args.precision}"] if args.precision else [])
     if args.n_train:
@@ -74,7 +75,8 @@ def run_config(model_name: str, args):
     if args.steps:
         base = resolve(args.preset, "prediction", WORLD, model_name, args.seed).train
         scale = args.steps / base.steps
-        overrides += [f"train.steps={args.steps}", f"train.warmup_steps={min(args.steps, round(base.warmup_steps * scale))}",
+        overrides += [f"train.steps={args.steps}",
+                      f"train.warmup_steps={min(args.steps, round(base.warmup_steps * scale))}",
                       f"train.horizon_ramp_steps={round(base.horizon_ramp_steps * scale)}"]
     return resolve(args.preset, "prediction", WORLD, model_name, args.seed, overrides)
 
@@ -183,7 +185,8 @@ def ratios(results: dict, reference: str = "neural_field") -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--models", nargs="+", choices=sorted(MODELS), default=["neural_field", "vae_lstm", "conv_lstm"])
+    parser.add_argument("--models", nargs="+", choices=sorted(MODELS),
+                        default=["neural_field", "vae_lstm", "conv_lstm"])
     parser.add_argument("--preset", default="quick")
     parser.add_argument("--steps", type=int, default=0, help="steps per stage (0: the preset's)")
     parser.add_argument("--n-train", type=int, default=0, help="training sequences (0: the preset's)")
@@ -230,7 +233,8 @@ def main() -> None:
 
     print(json.dumps({"benchmark": "baselines", "torch": torch.__version__, "threads": torch.get_num_threads(),
                       "cpu": cpu_model(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
-                      "device": str(device), "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+                      "device": str(device),
+                      "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
                       "world": WORLD, "preset": args.preset, "n_train": base.data.n_train, "n_test": len(probe.frames),
                       "n_observed": n_obs, "eval_every": args.eval_every, "references": refs, "target": target,
                       "target_rule": "--target" if args.target else "0.95 x empty_frame",

@@ -113,7 +113,8 @@ def main() -> None:
     cs = C.CatchPredictorSettings()
     if args.what == "catch-predictor":
         wm = load_world_model(args.world_model, world)
-        train, test = C.exploratory_episodes(world, args.episodes, 11, N_OBS, cs), C.exploratory_episodes(world, 256, 12, N_OBS, cs)
+        train = C.exploratory_episodes(world, args.episodes, 11, N_OBS, cs)
+        test = C.exploratory_episodes(world, 256, 12, N_OBS, cs)
         for reads, model in (("real frames", None), ("reconstructions", wm)):
             v_train, v_test = C.views_of(model, train, N_OBS, "cpu"), C.views_of(model, test, N_OBS, "cpu")
             y_train = C.catch_targets(world, train, args.target)

@@ -42,8 +42,8 @@ import platform
 import time
 
 import torch
-from _common import cpu_model, sync
 
+from _common import cpu_model, sync
 from nfwm import data as datasets
 from nfwm.config import resolve
 from nfwm.experiments import catching
@@ -168,7 +168,8 @@ def measure(job: str, repeat: int, device) -> list[dict]:
                      "bfloat16_s": round(best["bfloat16"], 4),
                      "speedup": round(best["float32"] / best["bfloat16"], 3),
                      "first_loss": first["float32"],
-                     "first_loss_rel_diff": abs(first["bfloat16"] - first["float32"]) / max(abs(first["float32"]), 1e-30)})
+                     "first_loss_rel_diff":
+                         abs(first["bfloat16"] - first["float32"]) / max(abs(first["float32"]), 1e-30)})
     return rows
 
 

@@ -90,8 +90,8 @@ import types
 
 import torch
 from torch.nn import functional as F
-from _common import cpu_model, sync
 
+from _common import cpu_model, sync
 from nfwm.config import resolve
 from nfwm.data import generate
 from nfwm.models import build_model, count_parameters
@@ -329,7 +329,8 @@ def lateral_conv_rate(spec: dict, repeat: int, device: torch.device, amp: bool) 
     C, (_, H, W) = spec["kwargs"].get("channels", 16), spec["frame_shape"]
     k = spec["kwargs"].get("kernel_size", 7)
     conv = torch.nn.Conv2d(C, C, k, padding=k // 2, bias=False).to(device)
-    x = torch.rand(B, C, H, W, device=device).contiguous(memory_format=state_memory_format(device))  # the state's layout
+    # the state's layout
+    x = torch.rand(B, C, H, W, device=device).contiguous(memory_format=state_memory_format(device))
     flops = 2 * B * (T - 1) * C * C * k * k * H * W
     best = math.inf
     with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
@@ -463,7 +464,8 @@ def main() -> None:
     device = torch.device(args.device)
     threads = args.threads or ([1, 2] if device.type == "cpu" else [torch.get_num_threads()])
     configs = args.configs or (["ballistic", "arm_quick"] + (["arm_paper"] if args.paper else []))
-    variants = ["eager"] + ([] if args.no_layouts else ["contiguous", "channels_last_weights"]) + (["compile"] if args.compile else []) \
+    variants = ["eager"] + ([] if args.no_layouts else ["contiguous", "channels_last_weights"]) \
+        + (["compile"] if args.compile else []) \
         + (["euler_full", "readout_after", "former", "fused_backward", "fft", "readout_linear"] if args.tried else [])
     if args.variants:
         variants = ["eager"] + [v for v in args.variants if v != "eager"]

@@ -68,7 +68,7 @@ def main() -> None:
                             "to_target": per_target}
     nf = out["models"].get("neural_field")
     if nf:
-        for m, v in out["models"].items():
+        for v in out["models"].values():
             v["median_over_neural_field"] = [
                 (t["median_s"] / n["median_s"]) if t["median_s"] and n["median_s"] else None
                 for t, n in zip(v["to_target"], nf["to_target"])]

@@ -35,7 +35,8 @@ def main() -> None:
     ap.add_argument("--val-seed", type=int, default=4242)
     ap.add_argument("--n-val", type=int, default=128)
     args = ap.parse_args()
-    cfg = resolve("quick", "prediction", "ballistic", "vae_lstm", seed=0, overrides=["train.threads=1", *args.overrides])
+    cfg = resolve("quick", "prediction", "ballistic", "vae_lstm", seed=0,
+                  overrides=["train.threads=1", *args.overrides])
     world, train = datasets.dataset("ballistic", cfg.data.n_train, cfg.data.seq_len, cfg.seed)
     _, val = datasets.dataset("ballistic", args.n_val, cfg.data.seq_len, args.val_seed)
     n_obs = cfg.data.n_observed

@@ -31,8 +31,8 @@ import json
 import os
 import re
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Iterator, Optional
 
 import pytest
 
@@ -56,7 +56,7 @@ class Record:
     trials: int = 0
     outcome: str = ""
     ok: bool = False
-    bug: Optional[str] = None
+    bug: str | None = None
     seconds: float = 0.0
     details: dict = field(default_factory=dict)
 
@@ -72,7 +72,7 @@ def _first_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {line}"[:300]
 
 
-def write(record: dict, path: Optional[str] = None) -> None:
+def write(record: dict, path: str | None = None) -> None:
     """Append one record to the log named by NFWM_RELIABILITY_LOG (nothing when it is unset)."""
     path = path or os.environ.get(LOG_ENV)
     if not path:
@@ -92,7 +92,7 @@ class Recorder:
         self.records: list[Record] = []
 
     @contextlib.contextmanager
-    def record(self, category: str, fault: str, bug: Optional[str] = None) -> Iterator[Record]:
+    def record(self, category: str, fault: str, bug: str | None = None) -> Iterator[Record]:
         if category not in CATEGORIES:
             raise ValueError(f"category must be one of {CATEGORIES}, got {category!r}")
         rec = Record(self.test, category, fault, bug=bug)

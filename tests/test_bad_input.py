@@ -45,7 +45,6 @@ from nfwm.cli import main
 from nfwm.models import MODELS, build_model
 from nfwm.sweep import SWEEP_DEFAULTS
 from nfwm.worlds import make_world
-
 from reliability_log import reliability  # noqa: F401  (the fixture)
 from test_reliability import PRESET
 

@@ -9,7 +9,6 @@ import scipy.stats
 
 from nfwm.analysis import body_schema
 from nfwm.io import NfwmError, atomic_savez, atomic_write_json
-
 from test_report import ARM_LOSS, N_OBS, SELECTIVITY, T, arm_rollouts, build_runs, run_dir
 
 CHANNELS = ("shoulder_C", "shoulder_R", "elbow_C", "elbow_R")

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from catching_tiny import N_OBS, ROOT, SMALL, WORLD, tiny_config, tiny_preset, tiny_world
 from nfwm.config import resolve
 from nfwm.data import EVAL_EPISODES_SEED
 from nfwm.experiments import catching
@@ -20,12 +21,9 @@ from nfwm.experiments.catching import stages
 from nfwm.io import NfwmError
 from nfwm.models import build_model
 from nfwm.models.catch_predictor import CatchPredictor
-from nfwm.models.policy import (PhysicsSimulator, Policy, PolicyController, PolicyTrainer, WorldModelSimulator,
-                                imagine)
+from nfwm.models.policy import PhysicsSimulator, Policy, PolicyController, PolicyTrainer, WorldModelSimulator, imagine
 from nfwm.worlds import arm, make_world
 from nfwm.worlds.arm import ArmWorld
-
-from catching_tiny import N_OBS, ROOT, SMALL, WORLD, tiny_config, tiny_preset, tiny_world
 
 
 def tiny_parts(world, seed=0):
@@ -71,8 +69,8 @@ def test_policy_training_never_updates_the_world_model_or_the_catch_predictor(tm
 
     monkeypatch.setattr(torch.optim, "Adam", RecordingAdam)
     cfg = tiny_config("neural_field")
-    scfg = catching.stage_config(cfg, "policy", dict(policy.hparams), steps=3, batch_size=2, lr=1e-2, grad_clip=1.0, n_train=4,
-                                 seq_len=N_OBS + 1, eval_every=0, extra={}, upstream="x")
+    scfg = catching.stage_config(cfg, "policy", dict(policy.hparams), steps=3, batch_size=2, lr=1e-2, grad_clip=1.0,
+                                 n_train=4, seq_len=N_OBS + 1, eval_every=0, extra={}, upstream="x")
     stages.fit(trainer, scfg, tmp_path / "policy", starts, progress=False)
 
     in_optimiser = {id(p) for opt in optimisers for g in opt.param_groups for p in g["params"]}
@@ -395,8 +393,8 @@ def test_the_physics_policy_can_maximise_the_log_soft_score():
     assert torch.allclose(loss, -world.soft_catch_log_score(out["states"]).mean())
     assert logs["catch_value"] == pytest.approx(world.soft_catch_score(out["states"]).mean().item())
     with pytest.raises(ValueError, match="soft_catch_log_fn"):
-        PolicyTrainer(policy, PhysicsSimulator(world), hold, 8, scorer="soft_catch", soft_catch_fn=world.soft_catch_score,
-                      objective="mean_log_prob")
+        PolicyTrainer(policy, PhysicsSimulator(world), hold, 8, scorer="soft_catch",
+                      soft_catch_fn=world.soft_catch_score, objective="mean_log_prob")
 
 
 def test_frame_skip_gives_the_head_the_frame_features_and_is_a_checked_setting():

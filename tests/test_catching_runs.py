@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from catching_tiny import WORLD, tiny_config
 from nfwm import checkpoint
 from nfwm.data import EVAL_EPISODES_SEED
 from nfwm.experiments import catching
@@ -20,9 +21,6 @@ from nfwm.experiments.catching import predictor as predictor_stage
 from nfwm.io import NfwmError, read_jsonl
 from nfwm.models.catch_predictor import CatchPredictor
 from nfwm.worlds import make_world
-
-from catching_tiny import WORLD, tiny_config
-
 
 # ---- end to end, and resume -------------------------------------------------------------------
 
@@ -155,7 +153,8 @@ def test_every_run_records_the_standing_diagnostics(finished_runs, key):
         assert d["ball_probe"] is None
     else:
         probe = d["ball_probe"]
-        assert set(probe) >= {"final_prob_with_ball", "final_prob_without_ball", "value_with_ball", "value_without_ball"}
+        assert set(probe) >= {"final_prob_with_ball", "final_prob_without_ball",
+                              "value_with_ball", "value_without_ball"}
     if key == "neural_field":
         wm = d["world_model_error"]
         assert wm["policy_episodes_blind_mse"] > 0 and wm["babbling_blind_mse"] > 0
@@ -211,7 +210,8 @@ def test_a_catch_predictor_under_min_auc_is_trained_again_and_the_best_kept(tmp_
 
     monkeypatch.setattr(predictor_stage, "catch_accuracy", fake)
     cfg = tiny_config("physics_predictor", ["extra.catch_predictor.retries=3", "extra.catch_predictor.min_auc=0.75",
-                                            "extra.catch_predictor.max_probe_ratio=1e9", "extra.catch_predictor.steps=1"])
+                                            "extra.catch_predictor.max_probe_ratio=1e9",
+                                            "extra.catch_predictor.steps=1"])
     out = catching.run(cfg, tmp_path / "run", progress=False)
     cp = out["catch_predictor"]
     assert [a["dir"] for a in cp["attempts"]] == ["catch_predictor", "catch_predictor_retry1", "catch_predictor_retry2"]

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from nfwm.analysis import figures
-
 from test_report import build_runs
 
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -44,7 +44,6 @@ from nfwm import checkpoint
 from nfwm import data as datasets
 from nfwm.analysis import macros
 from nfwm.io import read_jsonl
-
 from reliability_log import reliability  # noqa: F401  (the fixture)
 from test_report import build_runs
 

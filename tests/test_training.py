@@ -20,11 +20,9 @@ import pytest
 import torch
 from torch import nn
 
-from nfwm import checkpoint
-from nfwm.config import from_dict
+from nfwm import checkpoint, precision, training
+from nfwm.config import config_hash, from_dict
 from nfwm.io import NfwmError, read_jsonl
-from nfwm import precision, training
-from nfwm.config import config_hash
 from nfwm.training import (
     BatchSampler,
     TrainingInterrupted,
@@ -265,7 +263,8 @@ def test_load_model_and_config_from_a_checkpoint(tmp_path, monkeypatch):
     fit(trained, cfg, tmp_path, make_data(), progress=False)
     built = []
     monkeypatch.setattr(nfwm.models, "build_model",
-                        lambda name, frame_shape, motor_dim, **kw: built.append((name, frame_shape, motor_dim)) or TinyField(**kw),
+                        lambda name, frame_shape, motor_dim, **kw:
+                        built.append((name, frame_shape, motor_dim)) or TinyField(**kw),
                         raising=False)
     loaded = checkpoint.load_model(tmp_path)
     assert built == [("tiny", (1, 12, 12), 0)] and not loaded.training
@@ -365,7 +364,8 @@ def test_bfloat16_training_keeps_float32_weights_and_records_its_precision(tmp_p
     _, ref_lines = ref_default
     model = make_model()
     out = fit(model, tiny_cfg(precision="bfloat16"), tmp_path, make_data(), progress=False)
-    assert out["precision"] == "bfloat16" and checkpoint.read(tmp_path / "checkpoint.pt")["summary"]["precision"] == "bfloat16"
+    assert out["precision"] == "bfloat16"
+    assert checkpoint.read(tmp_path / "checkpoint.pt")["summary"]["precision"] == "bfloat16"
     assert all(p.dtype == torch.float32 for p in model.parameters())
     lines = [(r["stage"], r["step"], r["loss"]) for r in read_jsonl(tmp_path / "metrics.jsonl")]
     assert [line[:2] for line in lines] == [line[:2] for line in ref_lines]

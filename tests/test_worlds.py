@@ -1,9 +1,7 @@
 """Properties of every world (dm_control style), the ballistic and puck physics, the renderer,
 the Gymnasium wrappers against the batched simulators, and the dataset cache."""
 
-import dataclasses
 import math
-import os
 import subprocess
 import sys
 
@@ -158,7 +156,7 @@ def test_renderer_gradcheck_in_positions():
     b = torch.tensor([[6.4, 5.2]], dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda a, b: render.segments(a, b, 0.8, 8, 9), (a, b))
     layers = torch.rand(2, 3, 5, 6, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda l: render.union(l, dim=1), (layers,))
+    assert torch.autograd.gradcheck(lambda stack: render.union(stack, dim=1), (layers,))
 
 
 def test_renderer_gradient_is_nonzero_and_points_the_right_way():

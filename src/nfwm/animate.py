@@ -29,7 +29,6 @@ from __future__ import annotations
 import math
 from importlib import resources
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import torch
@@ -54,7 +53,7 @@ def pretrained_path(name: str) -> Path:
     return path
 
 
-def find_checkpoint(run_dir: Path) -> Optional[Path]:
+def find_checkpoint(run_dir: Path) -> Path | None:
     """The world model checkpoint of a run directory, if it has one."""
     for p in (run_dir / "world_model" / "checkpoint.pt", run_dir / "checkpoint.pt"):
         if p.is_file():
@@ -77,7 +76,7 @@ def test_sequence(cfg, index: int = 0):
 
 
 @torch.no_grad()
-def model_rollout(model, frames: torch.Tensor, motors: Optional[torch.Tensor], n_observed: int):
+def model_rollout(model, frames: torch.Tensor, motors: torch.Tensor | None, n_observed: int):
     """One rollout: truth (T, H, W), preds (T-1, H, W) and the state maps (T-1, C, H, W) or None."""
     model.eval()
     dtype = next(model.parameters()).dtype
@@ -110,7 +109,7 @@ def label(img: np.ndarray, texts: list[tuple[int, str]]) -> np.ndarray:
     return np.asarray(canvas)
 
 
-def compose(truth: np.ndarray, preds: np.ndarray, maps: Optional[np.ndarray], n_observed: int,
+def compose(truth: np.ndarray, preds: np.ndarray, maps: np.ndarray | None, n_observed: int,
             scale: int = 0) -> list[np.ndarray]:
     """The animation frames (H', W', 3) uint8 of one rollout; preds[t] and maps[t] predict truth[t + 1].
 
@@ -139,7 +138,7 @@ def compose(truth: np.ndarray, preds: np.ndarray, maps: Optional[np.ndarray], n_
     return out
 
 
-def animate_model(model, frames: torch.Tensor, motors: Optional[torch.Tensor], n_observed: int, out: str | Path,
+def animate_model(model, frames: torch.Tensor, motors: torch.Tensor | None, n_observed: int, out: str | Path,
                   fps: int = 10, scale: int = 0) -> Path:
     """Roll `model` out on one sequence frames (1, T, 1, H, W) and write the animation to `out`."""
     truth, preds, maps = model_rollout(model, frames, motors, n_observed)
@@ -195,7 +194,8 @@ def animate_run(run_dir: str | Path, out: str | Path, sequence: int = 0, fps: in
 def add_arguments(parser) -> None:
     """The arguments of `nfwm animate`."""
     parser.add_argument("run_dir", nargs="?", default=None, help="a run directory (runs/<exp>/<world>/<model>/seed<k>)")
-    parser.add_argument("--pretrained", choices=PRETRAINED, default=None, help="use a shipped checkpoint instead of a run")
+    parser.add_argument("--pretrained", choices=PRETRAINED, default=None,
+                        help="use a shipped checkpoint instead of a run")
     parser.add_argument("--out", required=True, help="output file, .gif or .mp4")
     parser.add_argument("--sequence", type=int, default=0, help="which test sequence")
     parser.add_argument("--source", choices=("auto", "checkpoint", "rollouts"), default="auto",

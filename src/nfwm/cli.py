@@ -20,8 +20,6 @@ from .worlds import WORLD_NAMES, ParamError
 
 
 def cmd_preview(args) -> int:
-    import numpy as np
-    import torch
 
     from . import viz
     from .data import generate
@@ -125,7 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     # The remaining commands live beside what they run; each module gives its arguments.
     for name, module, help_text in (
-        ("report", "nfwm.analysis.report", "results.json, results_macros.tex, report.md and figures from a runs directory"),
+        ("report", "nfwm.analysis.report",
+         "results.json, results_macros.tex, report.md and figures from a runs directory"),
         ("reproduce", "nfwm.sweep", "run every experiment x model x seed of a preset, then the report"),
         ("animate", "nfwm.animate", "the field's channels, prediction and truth over a rollout, as GIF or MP4"),
     ):

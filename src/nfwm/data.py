@@ -21,8 +21,8 @@ import io
 import json
 import logging
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import torch
 
@@ -107,7 +107,7 @@ def _serialize(key: dict, rollout: Rollout) -> bytes:
     return outer.getvalue()
 
 
-def _deserialize(path: Path, key: dict, world: World) -> Optional[Rollout]:
+def _deserialize(path: Path, key: dict, world: World) -> Rollout | None:
     """The cached rollout, or None (with the reason logged) if the file cannot be trusted."""
     try:
         outer = torch.load(path, map_location="cpu", weights_only=True)

@@ -13,7 +13,7 @@ episode of the env frame for frame.
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -29,7 +29,7 @@ EPISODE_STEPS = {"ballistic": 50, "puck": 50, "arm": 60}
 class NfwmEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 15}
 
-    def __init__(self, world: str = "ballistic", render_mode: Optional[str] = None, **params):
+    def __init__(self, world: str = "ballistic", render_mode: str | None = None, **params):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r} is not supported: use 'rgb_array' or None")
         self.world = make_world(world, **params)
@@ -42,7 +42,7 @@ class NfwmEnv(gym.Env):
             # The arm's EPH commands: C in [0, 1], R in [-1, 1].
             self.action_space = spaces.Box(
                 np.array([0, -1, 0, -1], np.float32), np.array([1, 1, 1, 1], np.float32), dtype=np.float32)
-        self._state: Optional[torch.Tensor] = None
+        self._state: torch.Tensor | None = None
 
     def _obs(self) -> np.ndarray:
         return self.world.render(self._state)[0].numpy().astype(np.float32)
@@ -54,7 +54,7 @@ class NfwmEnv(gym.Env):
             info["caught"] = bool(caught[0])
         return info
 
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         torch_seed = seed if seed is not None else int(self.np_random.integers(2**62))
         generator = torch.Generator().manual_seed(torch_seed)

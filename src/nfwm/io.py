@@ -18,8 +18,8 @@ import io
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 
 class NfwmError(Exception):
@@ -42,7 +42,8 @@ def atomic_write(path: str | os.PathLike, data: bytes) -> None:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise NfwmError(f"no space left to write {path}: free some disk space and rerun (the previous file is intact)") from exc
+            raise NfwmError(f"no space left to write {path}: free some disk space and rerun "
+                            "(the previous file is intact)") from exc
         raise
     # Make the rename itself durable.
     with contextlib.suppress(OSError):

@@ -35,8 +35,8 @@ import signal
 import threading
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -75,7 +75,7 @@ class TrainingInterrupted(Exception):
 # ---------------------------------------------------------------------------
 # Small pure pieces: seeds, schedules, the minibatch order.
 
-def _run_precision(name: str, device: torch.device, resumed: Optional[dict], checkpoint_path: Path) -> str:
+def _run_precision(name: str, device: torch.device, resumed: dict | None, checkpoint_path: Path) -> str:
     """The precision a run trains in: train.precision resolved when it begins (`resumed` None); on
     resume the one its checkpoint records in `resumed` (float32 for checkpoints from before the
     setting), so a run goes on in the arithmetic it began with, on any machine."""
@@ -176,8 +176,8 @@ class _SignalGuard:
 
     signals = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2)
 
-    def __enter__(self) -> "_SignalGuard":
-        self.pending: Optional[int] = None
+    def __enter__(self) -> _SignalGuard:
+        self.pending: int | None = None
         self.previous = {}
         # Handlers can only be installed from the main thread; elsewhere signals keep their defaults.
         if threading.current_thread() is threading.main_thread():
@@ -207,11 +207,13 @@ def _training_arrays(train_data, cfg: RunConfig):
                         f"{getattr(frames, 'shape', type(frames).__name__)}")
     N, T = frames.shape[:2]
     if T < cfg.data.seq_len:
-        raise NfwmError(f"train_data has {T} frames per sequence but data.seq_len={cfg.data.seq_len}: regenerate the data")
+        raise NfwmError(f"train_data has {T} frames per sequence but data.seq_len={cfg.data.seq_len}: "
+                        "regenerate the data")
     if N < cfg.train.batch_size:
         raise NfwmError(f"train_data has {N} sequences, fewer than train.batch_size={cfg.train.batch_size}")
     if motors is not None and (not isinstance(motors, torch.Tensor) or motors.ndim != 3 or motors.shape[:2] != (N, T)):
-        raise NfwmError(f"train_data.motors must be None or a tensor ({N}, {T}, M), got {getattr(motors, 'shape', motors)}")
+        raise NfwmError(f"train_data.motors must be None or a tensor ({N}, {T}, M), "
+                        f"got {getattr(motors, 'shape', motors)}")
     frames = frames[:, : cfg.data.seq_len]  # (N, T, C, H, W)
     motors = None if motors is None else motors[:, : cfg.data.seq_len]  # (N, T, M)
     return frames, motors
@@ -220,7 +222,7 @@ def _training_arrays(train_data, cfg: RunConfig):
 class _Accum:
     """Running sums for the averages of the next metrics line."""
 
-    def __init__(self, state: Optional[dict] = None):
+    def __init__(self, state: dict | None = None):
         self.sums: dict = dict(state["sums"]) if state else {}
         self.count: int = state["count"] if state else 0
 
@@ -306,13 +308,14 @@ def _plain_hparams(hparams) -> dict:
             raise NfwmError(f"model.hparams{key} is a {type(value).__name__}: hparams must hold only numbers, strings, "
                             f"booleans, None, lists and dicts")
     if not isinstance(hparams, dict):
-        raise NfwmError(f"model.hparams must be a dict of the constructor's keyword arguments, got {type(hparams).__name__}")
+        raise NfwmError(f"model.hparams must be a dict of the constructor's keyword arguments, "
+                        f"got {type(hparams).__name__}")
     check(hparams, "")
     return dict(hparams)
 
 
 def fit(model: torch.nn.Module, cfg: RunConfig, run_dir: str | Path, train_data,
-        eval_fn: Optional[EvalFn] = None, progress: bool = True) -> dict:
+        eval_fn: EvalFn | None = None, progress: bool = True) -> dict:
     """Train every stage of `model` (resuming from run_dir/checkpoint.pt); returns the final logs.
 
     Returns {"stages": {stage: {"final_loss", "steps", "wall_s", "eval"}}, "wall_s", "resumed",
@@ -386,7 +389,7 @@ def _diverged(loss_v: float, norm_v: float, stage: str, step: int, t: TrainConfi
                      f"lower train.lr (now {t.lr:g}){' or set train.grad_clip' if t.grad_clip == 0 else ''} and rerun")
 
 
-def _begin_stage(model, stage: str, si: int, n_sequences: int, cfg: RunConfig, state: Optional[dict]):
+def _begin_stage(model, stage: str, si: int, n_sequences: int, cfg: RunConfig, state: dict | None):
     """A stage's parameters, optimiser, sampler, step, log sums and wall time: fresh, or where the
     checkpoint `state` left them if it stopped inside this stage."""
     t = cfg.train

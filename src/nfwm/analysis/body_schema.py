@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -118,7 +117,7 @@ def figure_maps(r: dict) -> dict:
             "blind": bool(r["step"][i] >= r["n_observed"] - 1), "channels": list(MOTOR_CHANNELS)}
 
 
-def world_model_loss(run_dir: Path) -> Optional[float]:
+def world_model_loss(run_dir: Path) -> float | None:
     """The arm world model's held-out blind MSE from metrics.json, or None if the run lacks it."""
     m = json.loads((run_dir / METRICS_FILE).read_text(encoding="utf-8"))
     v = (m.get("world_model") or {}).get("test_blind_mse")

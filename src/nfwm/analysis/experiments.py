@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -107,7 +106,7 @@ def pooled_displacements(run_dirs: dict[int, Path]) -> tuple[np.ndarray, list[st
     """The blind-step displacements (sum of sequences, L) of every run's rollouts.npz, NaN-padded
     to one length, and one note per run that has none."""
     parts, notes = [], []
-    for seed, d in sorted(run_dirs.items()):
+    for _seed, d in sorted(run_dirs.items()):
         path = d / ROLLOUTS_FILE
         try:
             with np.load(path) as z:
@@ -253,7 +252,7 @@ def transfer(rates: dict[str, list[float]], n_boot: int, catch: dict, beyond_mod
             beyond_models[model]["transfer_efficiency_ci"] = [ci["low"], ci["high"]]
 
 
-def n_episodes(metrics_by: dict, notes: list[str]) -> Optional[int]:
+def n_episodes(metrics_by: dict, notes: list[str]) -> int | None:
     """The number of evaluation episodes every catching run shares, else None and a note."""
     episodes = sorted({int(m["n_episodes"]) for m in
                        (mm for (e, _, _), by in metrics_by.items() if e == "catching" for mm in by.values())
@@ -293,7 +292,7 @@ def finished_runs_exist(metrics_by: dict, experiment: str, world: str, model: st
 # --------------------------------------------------------------------------- sample sizes and missing runs
 
 
-def n_seeds(metrics_by: dict, notes: list[str]) -> Optional[int]:
+def n_seeds(metrics_by: dict, notes: list[str]) -> int | None:
     """The number of finished seeds, if every paper group that has any agrees; else None and a note."""
     counts = {f"{e}/{w}/{m}": len(metrics_by.get((e, w, m), {})) for (e, w), models in EXPECTED.items() for m in models}
     present = sorted({c for c in counts.values() if c > 0})
@@ -302,7 +301,7 @@ def n_seeds(metrics_by: dict, notes: list[str]) -> Optional[int]:
     return present[0] if len(present) == 1 else None
 
 
-def missing_runs(runs: list[Run], metrics_by: dict, seeds: Optional[list[int]]) -> list[str]:
+def missing_runs(runs: list[Run], metrics_by: dict, seeds: list[int] | None) -> list[str]:
     """One line per expected run that is not finished (or unreadable), and per unfinished run beyond the paper.
 
     seeds: the seeds every expected group should have (default: every seed found in any run directory).

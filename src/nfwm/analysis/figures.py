@@ -23,7 +23,6 @@ from __future__ import annotations
 import io
 import sys
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -52,7 +51,7 @@ class MissingRuns(NfwmError):
 # --------------------------------------------------------------------------- helpers
 
 
-def new_figure(width: float, height: float, layout: Optional[str] = None) -> Figure:
+def new_figure(width: float, height: float, layout: str | None = None) -> Figure:
     """A figure on an Agg canvas, outside pyplot (no global state, nothing to close)."""
     fig = Figure(figsize=(width, height), layout=layout)
     FigureCanvasAgg(fig)
@@ -137,7 +136,7 @@ class _quiet:
 # --------------------------------------------------------------------------- Fig. 2
 
 
-def fig_trajectories(runs_dir, out_dir, notes: Optional[list] = None, n_columns: int = 4) -> list[Path]:
+def fig_trajectories(runs_dir, out_dir, notes: list | None = None, n_columns: int = 4) -> list[Path]:
     """Fig. 2: each column overlays one ballistic test sequence's true arc and each model's blind
     centroid path (one seed: the lowest that both models have)."""
     by = runs_of(runs_dir, "prediction", "ballistic", PAPER_MODELS, need=ROLLOUTS_FILE)
@@ -172,7 +171,7 @@ def fig_trajectories(runs_dir, out_dir, notes: Optional[list] = None, n_columns:
 # --------------------------------------------------------------------------- Fig. 3
 
 
-def fig_arm_prediction(runs_dir, out_dir, notes: Optional[list] = None, n_blind_columns: int = 4) -> list[Path]:
+def fig_arm_prediction(runs_dir, out_dir, notes: list | None = None, n_blind_columns: int = 4) -> list[Path]:
     """Fig. 3: one held-out babbling sequence of the arm, true frames and each model's predictions
     at a few times; the dashed line separates the observed from the blind phase."""
     by = runs_of(runs_dir, "catching", "arm", PAPER_MODELS + ("conv_lstm",), need=ROLLOUTS_FILE)
@@ -213,7 +212,7 @@ def fig_arm_prediction(runs_dir, out_dir, notes: Optional[list] = None, n_blind_
 # --------------------------------------------------------------------------- Fig. 4
 
 
-def fig_policy_learning(runs_dir, out_dir, notes: Optional[list] = None) -> list[Path]:
+def fig_policy_learning(runs_dir, out_dir, notes: list | None = None) -> list[Path]:
     """Fig. 4: per model, the catch-predictor value of policy training (lines, right axis) and the
     real catch rate at each evaluation (points, left axis), medians over seeds with IQR."""
     models = PAPER_MODELS + ("conv_lstm", "physics")
@@ -256,7 +255,7 @@ def fig_policy_learning(runs_dir, out_dir, notes: Optional[list] = None) -> list
 # --------------------------------------------------------------------------- Fig. 5
 
 
-def training_curve(run_dir: Path) -> Optional[tuple[np.ndarray, np.ndarray]]:
+def training_curve(run_dir: Path) -> tuple[np.ndarray, np.ndarray] | None:
     """(steps, pixel MSE) of a world model's prediction stage from world_model/metrics.jsonl:
     the rows of the last stage that logs blind_mse (the VAE-LSTM's LSTM stage, the field's only one)."""
     rows = [r for r in read_jsonl(run_dir / "world_model" / "metrics.jsonl") if "blind_mse" in r]
@@ -267,7 +266,7 @@ def training_curve(run_dir: Path) -> Optional[tuple[np.ndarray, np.ndarray]]:
     return np.array([r["step"] for r in rows]), np.array([r["blind_mse"] for r in rows], dtype=np.float64)
 
 
-def fig_loss_curves(runs_dir, out_dir, notes: Optional[list] = None) -> list[Path]:
+def fig_loss_curves(runs_dir, out_dir, notes: list | None = None) -> list[Path]:
     """Fig. 5: training pixel MSE of the world models over steps, median and IQR band over seeds,
     ballistic (Exp. 1) and arm (Exp. 2), neural field vs VAE-LSTM."""
     panels = []
@@ -298,7 +297,7 @@ def fig_loss_curves(runs_dir, out_dir, notes: Optional[list] = None) -> list[Pat
 # --------------------------------------------------------------------------- Fig. 6
 
 
-def fig_body_schema(runs_dir, out_dir, notes: Optional[list] = None, maps: Optional[dict] = None) -> list[Path]:
+def fig_body_schema(runs_dir, out_dir, notes: list | None = None, maps: dict | None = None) -> list[Path]:
     """Fig. 6: the true frame and the prediction, then the four motor-gated channel maps of one frame
     (orange positive, green negative, each on its own symmetric scale) with the ball's contour dotted.
 
@@ -363,7 +362,7 @@ def horizon_curves(experiment: str, world: str, dirs: dict[int, Path]) -> list[n
     return out
 
 
-def fig_horizon_error(runs_dir, out_dir, notes: Optional[list] = None) -> list[Path]:
+def fig_horizon_error(runs_dir, out_dir, notes: list | None = None) -> list[Path]:
     """MSE per blind step over the horizon, median and IQR over seeds per model, one panel per world,
     with the trivial references per step (computed on a run's stored sequences)."""
     models = PAPER_MODELS + ("conv_lstm",)
@@ -411,8 +410,8 @@ FIGURES = {
 }
 
 
-def write_figures(runs_dir, out_dir, notes: Optional[list] = None,
-                  body_schema_maps: Optional[dict] = None) -> list[Path]:
+def write_figures(runs_dir, out_dir, notes: list | None = None,
+                  body_schema_maps: dict | None = None) -> list[Path]:
     """Every figure whose runs exist, as PDF and PNG under out_dir; returns the files written.
 
     A figure without runs is skipped: its note goes to `notes` (if given) and to stderr.

@@ -21,9 +21,9 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from importlib import resources
-from typing import Callable, Mapping, Optional
 
 from .runs import lookup
 
@@ -135,7 +135,7 @@ def is_missing(value) -> bool:
         return True
 
 
-def format_value(fmt: str, value) -> Optional[str]:
+def format_value(fmt: str, value) -> str | None:
     """FORMATTERS[fmt](value), or None when the value is missing."""
     return None if is_missing(value) else FORMATTERS[fmt](float(value))
 

@@ -27,17 +27,16 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
 from .. import __version__
 from ..io import NfwmError, atomic_write_json, atomic_write_text
 from . import experiments, macros, stats
-from .macros import MACRO_SPECS, MOTOR_CHANNELS
 
 # The names marked F401 lived here before the analysis was split up: still importable from here.
 from .experiments import BOOT_SEED, EXPECTED, N_BOOT, compare, describe, finite, ratio, training_precisions  # noqa: F401
+from .macros import MACRO_SPECS, MOTOR_CHANNELS
 from .runs import LABELS, Run, find_runs, finished_runs, load_finished, lookup, per_seed, read_json  # noqa: F401
 from .tables import num, plain, render_markdown
 
@@ -49,7 +48,7 @@ SIGNIFICANCE = 0.05
 # --------------------------------------------------------------------------- the analysis
 
 
-def analyse(runs_dir: str | Path, n_boot: int = N_BOOT, seeds: Optional[list[int]] = None) -> dict:
+def analyse(runs_dir: str | Path, n_boot: int = N_BOOT, seeds: list[int] | None = None) -> dict:
     """Everything the report shows, from the finished runs of runs_dir (nothing is written).
 
     seeds: the seeds every expected group should have (default: every seed found in any run
@@ -115,7 +114,7 @@ def judge(results: dict, bs: dict) -> list[dict]:
     pp = lambda *names: [plain(printed[n]) for n in names]  # noqa: E731 (the paper's own strings)
     out = []
 
-    def add(claim, paper, ours, ok: Optional[bool], note=""):
+    def add(claim, paper, ours, ok: bool | None, note=""):
         out.append({"claim": claim, "paper": paper, "ours": ours, "note": note,
                     "status": "not measured" if ok is None else ("reproduced" if ok else "not reproduced")})
 
@@ -195,7 +194,7 @@ def jsonable(x):
 
 
 def write_report(runs_dir: str | Path, out_dir: str | Path | None = None, *, figures: bool = True,
-                 n_boot: int = N_BOOT, seeds: Optional[list[int]] = None) -> dict[str, Path]:
+                 n_boot: int = N_BOOT, seeds: list[int] | None = None) -> dict[str, Path]:
     """Analyse every finished run of runs_dir and write the report (default out_dir: runs_dir/report).
 
     Returns {"results": results.json, "macros": results_macros.tex, "report": report.md} plus

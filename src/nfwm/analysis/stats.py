@@ -21,7 +21,7 @@ lists each call and the paper's numbers it reproduces.
 from __future__ import annotations
 
 import warnings
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import scipy

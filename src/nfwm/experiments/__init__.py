@@ -42,7 +42,8 @@ def check_buildable(cfg) -> None:
     world = make_world(cfg.world, **cfg.data.world)  # ParamError names the parameter
     allowed = set(MODELS) | ({"physics", "physics_predictor"} if cfg.experiment == "catching" else set())
     if cfg.model.name not in allowed:
-        raise NfwmError(f"unknown model {cfg.model.name!r} for {cfg.experiment}: choose one of {', '.join(sorted(allowed))}")
+        raise NfwmError(f"unknown model {cfg.model.name!r} for {cfg.experiment}: "
+                        f"choose one of {', '.join(sorted(allowed))}")
     if cfg.model.name in MODELS:
         try:
             build_model(cfg.model.name, frame_shape=world.frame_shape, motor_dim=world.action_dim, **cfg.model.kwargs)

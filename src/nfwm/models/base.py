@@ -26,7 +26,7 @@ Single-stage models train the blind-step loss; the VAE-LSTM has two stages.
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -64,7 +64,7 @@ class WorldModel(nn.Module):
     def init_state(self, batch: int, device=None):
         raise NotImplementedError
 
-    def step(self, state, frame: Optional[Tensor], motor: Optional[Tensor]):
+    def step(self, state, frame: Tensor | None, motor: Tensor | None):
         """One update. frame (B, 1, H, W) or None (blind), motor (B, M) or None -> (state, pred (B, 1, H, W))."""
         raise NotImplementedError
 
@@ -72,7 +72,7 @@ class WorldModel(nn.Module):
         """The part of the state that analysis reads, one (B, ...) tensor (e.g. the field (B, C, H, W))."""
         raise NotImplementedError
 
-    def rollout(self, frames: Tensor, motors: Optional[Tensor] = None, n_observed: int = 3,
+    def rollout(self, frames: Tensor, motors: Tensor | None = None, n_observed: int = 3,
                 return_states: bool = False):
         """Predict frames[:, 1:] seeing frames[:, t] only for t < n_observed.
 
@@ -102,7 +102,7 @@ class WorldModel(nn.Module):
         self._check_stage(stage)
         return list(self.parameters())
 
-    def stage_loss(self, stage: str, frames: Tensor, motors: Optional[Tensor], n_observed: int):
+    def stage_loss(self, stage: str, frames: Tensor, motors: Tensor | None, n_observed: int):
         """The blind-step MSE of a rollout. Returns (loss, {"blind_mse": float})."""
         self._check_stage(stage)
         loss = blind_mse(self.rollout(frames, motors, n_observed), frames, n_observed)
@@ -116,7 +116,7 @@ class WorldModel(nn.Module):
     def _dtype(self) -> torch.dtype:
         return next(self.parameters()).dtype
 
-    def check_frame(self, frame: Optional[Tensor], batch: Optional[int] = None) -> None:
+    def check_frame(self, frame: Tensor | None, batch: int | None = None) -> None:
         """A single frame (B, 1, H, W) of the model's float dtype, or None."""
         if frame is None:
             return
@@ -128,7 +128,7 @@ class WorldModel(nn.Module):
         if frame.dtype != self._dtype():
             raise ValueError(f"frame must be {self._dtype()}, got {frame.dtype}")
 
-    def check_motor(self, motor: Optional[Tensor], batch: int) -> None:
+    def check_motor(self, motor: Tensor | None, batch: int) -> None:
         """A motor command (B, M) of the model's float dtype; None exactly when M = 0."""
         M = self.motor_dim
         if M == 0:
@@ -140,7 +140,7 @@ class WorldModel(nn.Module):
         if motor.dtype != self._dtype():
             raise ValueError(f"motor must be {self._dtype()}, got {motor.dtype}")
 
-    def check_inputs(self, frames: Tensor, motors: Optional[Tensor], n_observed: int) -> tuple[int, int]:
+    def check_inputs(self, frames: Tensor, motors: Tensor | None, n_observed: int) -> tuple[int, int]:
         """Validate a rollout's inputs; returns (B, T)."""
         expected = f"(B, T, {', '.join(map(str, self.frame_shape))}) with T >= 2"
         if not isinstance(frames, Tensor) or frames.dim() != 5 or tuple(frames.shape[2:]) != self.frame_shape \

@@ -18,7 +18,7 @@ labels (`stage_loss(stage, frames, labels)`).
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn

@@ -16,8 +16,6 @@ information moves at most kernel_size // 2 pixels per step.
 
 from __future__ import annotations
 
-from typing import Optional
-
 import torch
 from torch import Tensor, nn
 
@@ -70,7 +68,7 @@ class ConvLSTM(WorldModel):
     def analysis_state(self, state) -> Tensor:
         return state[0]  # (B, C, H, W): the hidden maps
 
-    def step(self, state, frame: Optional[Tensor], motor: Optional[Tensor]):
+    def step(self, state, frame: Tensor | None, motor: Tensor | None):
         h, c, last = state
         B, _, H, W = h.shape
         self.check_frame(frame, B)

@@ -22,8 +22,6 @@ freshly built field's activity can only decay.
 
 from __future__ import annotations
 
-from typing import Optional
-
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -134,7 +132,7 @@ class NeuralField(WorldModel):
     def analysis_state(self, state: Tensor) -> Tensor:
         return state  # (B, C, H, W)
 
-    def update(self, h: Tensor, drive_in: Optional[Tensor], motor: Optional[Tensor]) -> Tensor:
+    def update(self, h: Tensor, drive_in: Tensor | None, motor: Tensor | None) -> Tensor:
         """One field update from h (B, C, H, W) given the input drive W_in * I_t (B, C, H, W) or None."""
         drive = self.lateral(F.relu(h))  # (B, C, H, W)
         if drive_in is not None:
@@ -149,13 +147,13 @@ class NeuralField(WorldModel):
             h = h * torch.cat([motor, ones], dim=1)[:, :, None, None]  # (B, C, H, W)
         return h
 
-    def step(self, state: Tensor, frame: Optional[Tensor], motor: Optional[Tensor]):
+    def step(self, state: Tensor, frame: Tensor | None, motor: Tensor | None):
         self.check_frame(frame, state.shape[0])
         self.check_motor(motor, state.shape[0])
         h = self.update(state, None if frame is None else self.input(frame), motor)
         return h, self.readout(h)  # (B, C, H, W), (B, 1, H, W)
 
-    def rollout(self, frames: Tensor, motors: Optional[Tensor] = None, n_observed: int = 3,
+    def rollout(self, frames: Tensor, motors: Tensor | None = None, n_observed: int = 3,
                 return_states: bool = False):
         # Same protocol as WorldModel.rollout, with the input convolution batched over the
         # observed frames. The readout runs inside the loop on each new state: reading out all

@@ -45,7 +45,7 @@ log objective -mean_b log soft_catch_score(states_b) (`arm.soft_catch_log_score`
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -210,7 +210,7 @@ class PolicyController:
 
     def __init__(self, policy: Policy, hold: Tensor, n_observed: int):
         self.policy, self.hold, self.n_observed = policy, hold, n_observed
-        self.memory: Optional[Tensor] = None
+        self.memory: Tensor | None = None
 
     @torch.no_grad()
     def __call__(self, t: int, frame: Tensor, state: Tensor) -> Tensor:
@@ -239,7 +239,7 @@ class PolicyTrainer(nn.Module):
     """
 
     def __init__(self, policy: Policy, simulator, hold: Tensor, episode_steps: int,
-                 catch_predictor: Optional[CatchPredictor] = None, scorer: str = "catch_predictor",
+                 catch_predictor: CatchPredictor | None = None, scorer: str = "catch_predictor",
                  soft_catch_fn=None, segment_steps: int = 0, action_reg: float = 0.01,
                  objective: str = "mean_prob", smoothness_reg: float = 0.0, soft_catch_log_fn=None):
         """
@@ -289,7 +289,7 @@ class PolicyTrainer(nn.Module):
         self.simulator = simulator
 
     @property
-    def catch_predictor(self) -> Optional[CatchPredictor]:
+    def catch_predictor(self) -> CatchPredictor | None:
         return self.frozen.get("catch_predictor")
 
     def train(self, mode: bool = True):

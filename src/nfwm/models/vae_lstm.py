@@ -16,8 +16,6 @@ paper draws with the neural field's 13K-50K.
 
 from __future__ import annotations
 
-from typing import Optional
-
 import torch
 from torch import Tensor, nn
 from torch.func import functional_call
@@ -47,7 +45,8 @@ class Encoder(nn.Module):
             self.sizes.append((_conv_out(h), _conv_out(w)))
         h, w = self.sizes[-1]
         if min(h, w) < 1:
-            raise ValueError(f"frames of shape {frame_shape} are too small for the VAE's 3 stride-2 convs (need H, W >= 8)")
+            raise ValueError(f"frames of shape {frame_shape} are too small for the VAE's 3 stride-2 convs "
+                             "(need H, W >= 8)")
         self.flat = c_in * h * w
         self.mu = nn.Linear(self.flat, latent_dim)
         self.log_var = nn.Linear(self.flat, latent_dim)
@@ -115,7 +114,8 @@ class VAELSTM(WorldModel):
         for name, v in (("latent_dim", latent_dim), ("hidden_dim", hidden_dim)):
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-        for name, v in (("beta", beta), ("latent_loss_weight", latent_loss_weight), ("frame_loss_weight", frame_loss_weight)):
+        weights = (("beta", beta), ("latent_loss_weight", latent_loss_weight), ("frame_loss_weight", frame_loss_weight))
+        for name, v in weights:
             if not v >= 0:
                 raise ValueError(f"{name} must be >= 0, got {v!r}")
         if not isinstance(vae_frames_per_sequence, int) or vae_frames_per_sequence < 0:
@@ -164,14 +164,14 @@ class VAELSTM(WorldModel):
     def analysis_state(self, state) -> Tensor:
         return state[2]  # (B, Z): the predicted next latent
 
-    def lstm_step(self, state, z: Tensor, motor: Optional[Tensor]):
+    def lstm_step(self, state, z: Tensor, motor: Tensor | None):
         """Advance the LSTM on latent z (B, Z); returns the new state (its [2] is z^_{t+1})."""
         h, c, _ = state
         x = z if not self.motor_dim else torch.cat([z, motor], dim=1)  # (B, Z + M)
         h, c = self.lstm(x, (h, c))
         return h, c, z + self.head(h)
 
-    def step(self, state, frame: Optional[Tensor], motor: Optional[Tensor]):
+    def step(self, state, frame: Tensor | None, motor: Tensor | None):
         B = state[0].shape[0]
         self.check_frame(frame, B)
         self.check_motor(motor, B)
@@ -179,7 +179,7 @@ class VAELSTM(WorldModel):
         state = self.lstm_step(state, z, motor)
         return state, self.decode(state[2])  # (B, 1, H, W)
 
-    def latent_rollout(self, frames: Tensor, motors: Optional[Tensor], n_observed: int) -> tuple[Tensor, Tensor]:
+    def latent_rollout(self, frames: Tensor, motors: Tensor | None, n_observed: int) -> tuple[Tensor, Tensor]:
         """(latents (B, n, Z) of the n = min(n_observed, T-1) observed frames, predicted latents (B, T-1, Z));
         z^[:, t] predicts the latent of frames[:, t+1].
 
@@ -200,7 +200,7 @@ class VAELSTM(WorldModel):
             z_hat.append(state[2])
         return z_seen, torch.stack(z_hat, dim=1)  # (B, n_in, Z), (B, T-1, Z)
 
-    def rollout(self, frames: Tensor, motors: Optional[Tensor] = None, n_observed: int = 3,
+    def rollout(self, frames: Tensor, motors: Tensor | None = None, n_observed: int = 3,
                 return_states: bool = False):
         # WorldModel.rollout's protocol, with encoder and decoder batched over time.
         B, T = self.check_inputs(frames, motors, n_observed)
@@ -218,7 +218,7 @@ class VAELSTM(WorldModel):
             return list(self.encoder.parameters()) + list(self.decoder.parameters())
         return list(self.lstm.parameters()) + list(self.head.parameters())
 
-    def stage_loss(self, stage: str, frames: Tensor, motors: Optional[Tensor], n_observed: int):
+    def stage_loss(self, stage: str, frames: Tensor, motors: Tensor | None, n_observed: int):
         """Stage "vae": VAE loss over every frame. Stage "lstm": blind latent and frame MSE on the frozen VAE."""
         self._check_stage(stage)
         B, T = self.check_inputs(frames, motors, n_observed)

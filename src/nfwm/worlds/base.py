@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Callable, NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -65,14 +66,14 @@ class Rollout:
     positions: Tensor  # (B, T, K, 2) object centres, pixels (x, y); K = len(object_names)
     masks: Tensor  # (B, T, K, H, W) bool, one mask per object (analysis only)
     states: Tensor  # (B, T, S) raw simulator states
-    motors: Optional[Tensor] = None  # (B, T, M) motor commands, worlds with actions only
-    caught: Optional[Tensor] = None  # (B, T) bool, the catch event has happened by step t (arm only)
+    motors: Tensor | None = None  # (B, T, M) motor commands, worlds with actions only
+    caught: Tensor | None = None  # (B, T) bool, the catch event has happened by step t (arm only)
 
-    def to(self, device) -> "Rollout":
+    def to(self, device) -> Rollout:
         return Rollout(**{f.name: (None if (v := getattr(self, f.name)) is None else v.to(device))
                           for f in fields(self)})
 
-    def __getitem__(self, index) -> "Rollout":
+    def __getitem__(self, index) -> Rollout:
         return Rollout(**{f.name: (None if (v := getattr(self, f.name)) is None else v[index]) for f in fields(self)})
 
     def as_numpy(self) -> dict:
@@ -104,7 +105,7 @@ class World:
     def initial_state(self, batch: int, generator: torch.Generator) -> Tensor:
         raise NotImplementedError
 
-    def step(self, state: Tensor, action: Optional[Tensor]) -> Tensor:
+    def step(self, state: Tensor, action: Tensor | None) -> Tensor:
         raise NotImplementedError
 
     def layers(self, state: Tensor) -> Tensor:
@@ -121,7 +122,7 @@ class World:
         """The observed frame: the soft union of the object layers, (B, 1, H, W) in [0, 1]."""
         return render.union(self.layers(state), dim=1).unsqueeze(1)
 
-    def caught(self, state: Tensor) -> Optional[Tensor]:
+    def caught(self, state: Tensor) -> Tensor | None:
         """(B,) bool where the world has a catch event (the arm), else None."""
         return None
 
@@ -134,8 +135,8 @@ class World:
         batch: int,
         steps: int,
         generator: torch.Generator,
-        actions: Optional[Tensor | Controller] = None,
-        state: Optional[Tensor] = None,
+        actions: Tensor | Controller | None = None,
+        state: Tensor | None = None,
     ) -> Rollout:
         """Run `steps` states from a random start (or the given `state`)."""
         if state is None:
@@ -158,7 +159,7 @@ class World:
                 state = self.step(state, action)
         return self.record(torch.stack(states, dim=1), torch.stack(motors, dim=1) if motors else None)
 
-    def record(self, states: Tensor, motors: Optional[Tensor] = None) -> Rollout:
+    def record(self, states: Tensor, motors: Tensor | None = None) -> Rollout:
         """Frames, positions and masks of a (B, T, S) state trajectory."""
         B, T, S = states.shape
         flat = states.reshape(B * T, S)

@@ -57,19 +57,44 @@ from ...io import NfwmError, atomic_savez, atomic_write_json, atomic_write_text
 from ...models.policy import PhysicsSimulator, WorldModelSimulator
 from ...training import resolve_device
 from ...worlds import make_world
-from .data import (BALL_REMOVED_X_M, EVAL_BATCH, EpisodeStarts, ExploratoryController, LabelledViews, catch_rate,
-                   catch_targets, deploy, episode_starts, evaluation_starts, exploratory_episodes, hold_command,
-                   predictor_episodes, replay, starts_of, views_of, with_hold, without_ball)
-from .diagnostics import (action_diversity, ball_probe, blind_mse, imagined_vs_real, policy_diagnostics,
-                          rollout_arrays)
-from .policy import (deploy_policy, imagined_catch_prob, policy_config, policy_kwargs, policy_stage,
-                     policy_summary)
+from .data import (
+    BALL_REMOVED_X_M,
+    EVAL_BATCH,
+    EpisodeStarts,
+    ExploratoryController,
+    LabelledViews,
+    catch_rate,
+    catch_targets,
+    deploy,
+    episode_starts,
+    evaluation_starts,
+    exploratory_episodes,
+    hold_command,
+    predictor_episodes,
+    replay,
+    starts_of,
+    views_of,
+    with_hold,
+    without_ball,
+)
+from .diagnostics import action_diversity, ball_probe, blind_mse, imagined_vs_real, policy_diagnostics, rollout_arrays
+from .policy import deploy_policy, imagined_catch_prob, policy_config, policy_kwargs, policy_stage, policy_summary
 from .predictor import auc, catch_accuracy, catch_predictor_config, catch_predictor_stage
-from .settings import (CATCH_TEST_SEED, PHYSICS, PHYSICS_MODELS, PHYSICS_PREDICTOR, VALIDATION_EPISODES_SEED,
-                       WORLD_MODELS, CatchingSettings, CatchPredictorSettings, PolicySettings, check_config,
-                       scorer_of, settings)
+from .settings import (
+    CATCH_TEST_SEED,
+    PHYSICS,
+    PHYSICS_MODELS,
+    PHYSICS_PREDICTOR,
+    VALIDATION_EPISODES_SEED,
+    WORLD_MODELS,
+    CatchingSettings,
+    CatchPredictorSettings,
+    PolicySettings,
+    check_config,
+    scorer_of,
+    settings,
+)
 from .stages import completed, run_stage, stage_config, timed, world_model_config, world_model_stage
-
 
 # The names this package has always offered (tests, bench scripts and docs import them from here).
 __all__ = [

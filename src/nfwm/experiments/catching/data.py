@@ -125,12 +125,12 @@ def predictor_episodes(world: World, n: int, seed: int, n_observed: int, s: Catc
     return datasets.cat_rollouts(parts)
 
 
-def episode_starts(world: World, n: int, seed: int, n_observed: int) -> "EpisodeStarts":
+def episode_starts(world: World, n: int, seed: int, n_observed: int) -> EpisodeStarts:
     """The first n_observed + 1 real frames and states of n episodes under the hold command."""
     return starts_of(world, world.initial_state(n, torch.Generator().manual_seed(int(seed))), n_observed)
 
 
-def starts_of(world: World, starts: Tensor, n_observed: int) -> "EpisodeStarts":
+def starts_of(world: World, starts: Tensor, n_observed: int) -> EpisodeStarts:
     """The first n_observed + 1 real frames and states from start states (N, S) under the hold command."""
     hold = hold_command(world.params).to(starts).expand(len(starts), n_observed + 1, -1).contiguous()
     r = world.simulate(len(starts), n_observed + 1, torch.Generator(), actions=hold, state=starts)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Optional
-
 import numpy as np
 import torch
 from torch import Tensor
@@ -49,7 +47,7 @@ def action_diversity(motors: Tensor, n_observed: int) -> float:
 
 
 def policy_diagnostics(world: World, world_model, predictor, deployed: Rollout, babbling: Rollout, n_observed: int,
-                       device, babbling_blind_mse: Optional[float] = None) -> dict:
+                       device, babbling_blind_mse: float | None = None) -> dict:
     """The standing diagnostics of a catching run, on its deployed episodes (docs/catching.md);
     `babbling_blind_mse` is the world model's blind MSE on `babbling` where it is already known."""
     out = {"action_diversity": {"policy": action_diversity(deployed.motors, n_observed),

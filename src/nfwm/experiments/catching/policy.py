@@ -41,7 +41,7 @@ def policy_config(cfg: RunConfig, ps: PolicySettings, scorer: str, episode_steps
 
 
 @torch.no_grad()
-def imagined_catch_prob(trainer: PolicyTrainer, starts: "EpisodeStarts", n_observed: int, device) -> float:
+def imagined_catch_prob(trainer: PolicyTrainer, starts: EpisodeStarts, n_observed: int, device) -> float:
     """Mean over imagined episodes from `starts` of what the frozen scorer expects at the end: the
     predicted P(caught by the last step), or the soft catch score for the "soft_catch" scorer."""
     total = 0.0

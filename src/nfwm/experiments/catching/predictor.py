@@ -17,8 +17,15 @@ from ...models import count_parameters
 from ...models.catch_predictor import CatchPredictor
 from ...training import derive_seed
 from . import diagnostics
-from .data import (EVAL_BATCH, LabelledViews, catch_rate, catch_targets, exploratory_episodes, predictor_episodes,
-                   views_of)
+from .data import (
+    EVAL_BATCH,
+    LabelledViews,
+    catch_rate,
+    catch_targets,
+    exploratory_episodes,
+    predictor_episodes,
+    views_of,
+)
 from .settings import CATCH_TEST_SEED, CatchPredictorSettings
 from .stages import final_loss, read_json, run_stage, stage_config, timed
 

@@ -7,7 +7,6 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Optional
 
 import torch
 
@@ -44,7 +43,7 @@ def world_model_config(cfg: RunConfig) -> RunConfig:
     return dataclasses.replace(cfg, extra={})
 
 
-def completed(model: torch.nn.Module, scfg: RunConfig, stage_dir: Path, device) -> Optional[dict]:
+def completed(model: torch.nn.Module, scfg: RunConfig, stage_dir: Path, device) -> dict | None:
     """The summary of a stage whose checkpoint says it is complete (its weights loaded into model), else None."""
     path = stage_dir / checkpoint.FILENAME
     if not path.exists():
@@ -108,12 +107,12 @@ def timed(fn):
     return out, time.perf_counter() - t0
 
 
-def read_json(path: Path) -> Optional[dict]:
+def read_json(path: Path) -> dict | None:
     """The JSON file's content, or None where there is no file."""
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def final_loss(log: dict) -> Optional[float]:
+def final_loss(log: dict) -> float | None:
     """The last stage's final loss of a `fit` summary (None without one)."""
     stages = (log or {}).get("stages", {})
     return stages[list(stages)[-1]]["final_loss"] if stages else None
