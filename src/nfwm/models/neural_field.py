@@ -47,12 +47,8 @@ def conv_gain_bound(weight: Tensor, height: int, width: int) -> Tensor:
 
 def state_memory_format(device: torch.device) -> torch.memory_format:
     """The layout of the field's state: channels_last on the CPU, where oneDNN's convolutions run
-    faster in it (every update then keeps it: its outputs follow their input's layout).
-
-    Measured side by side (bench/throughput.py --tried, `contiguous`, docs/performance.md):
-    1.03-1.07x on a ballistic training step, neutral within noise on the arm's (0.96-1.12).
-    On CUDA it is left contiguous: unmeasured there.
-    """
+    faster in it (docs/performance.md); every update keeps it, as outputs follow their input's
+    layout. On CUDA it is left contiguous (unmeasured there)."""
     return torch.channels_last if torch.device(device).type == "cpu" else torch.contiguous_format
 
 
@@ -137,9 +133,8 @@ class NeuralField(WorldModel):
         drive = self.lateral(F.relu(h))  # (B, C, H, W)
         if drive_in is not None:
             drive = drive + drive_in
-        # At dt/tau = 1 (both presets) the Euler step is h = drive: skipping the three
-        # elementwise passes of h + 1 * (drive - h) made a ballistic training step 1.01-1.06x
-        # faster (bench/throughput.py --tried, docs/performance.md).
+        # At dt/tau = 1 (both presets) the Euler step is h = drive: three elementwise passes
+        # fewer (docs/performance.md).
         h = drive if self.dt_over_tau == 1.0 else h + self.dt_over_tau * (drive - h)
         if self.motor_dim:
             # Gain modulation of the first M maps: one broadcast multiply by [m, 1, ..., 1].
@@ -156,10 +151,9 @@ class NeuralField(WorldModel):
     def rollout(self, frames: Tensor, motors: Tensor | None = None, n_observed: int = 3,
                 return_states: bool = False):
         # Same protocol as WorldModel.rollout, with the input convolution batched over the
-        # observed frames. The readout runs inside the loop on each new state: reading out all
-        # states at once after the loop meant stacking them into one (B, T-1, C, H, W) tensor
-        # and, in the backward, convolving through strided slices of its gradient, which made
-        # a ballistic training step 1.14-1.49x slower (bench/throughput.py --tried, `readout_after`).
+        # observed frames. The readout runs inside the loop on each new state: once after the
+        # loop it reads a stacked (B, T-1, C, H, W) tensor through strided slices in the backward,
+        # which is slower (docs/performance.md).
         B, T = self.check_inputs(frames, motors, n_observed)
         n_in = min(n_observed, T - 1)
         drive_in = self.input(frames[:, :n_in].flatten(0, 1)).unflatten(0, (B, n_in))  # (B, n_in, C, H, W)
