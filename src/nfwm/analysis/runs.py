@@ -97,8 +97,14 @@ def read_json(path: Path) -> dict:
 
 
 def read_metrics(run_dir: Path) -> dict:
-    """A run's metrics.json as a dict, or an NfwmError naming the file."""
-    return read_json(Path(run_dir) / METRICS_FILE)
+    """A run's metrics.json as a dict, or an NfwmError naming the file and the fix."""
+    path = Path(run_dir) / METRICS_FILE
+    try:
+        return read_json(path)
+    except NfwmError as exc:
+        # metrics.json is written last and atomically: an unreadable one was damaged afterwards
+        raise NfwmError(f"{exc}; delete it and rerun the run (nfwm train or nfwm reproduce), which evaluates "
+                        "it again from its finished checkpoints") from None
 
 
 def load_finished(runs: Iterable[Run]) -> tuple[dict, dict, list[str]]:
