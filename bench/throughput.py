@@ -5,77 +5,38 @@
     python bench/throughput.py --threads 1 2 4 --repeat 5       # more threads, more repeats
     python bench/throughput.py --device cuda --amp --compile --paper
 
-One process. First the single-precision matmul rate of the machine: `a @ b` of two
-n x n matrices (`--matmul-n`, default 2048 on the CPU, 8192 on CUDA), the best of
-`--repeat` runs, GFLOP/s = 2 n^3 / t. Then the neural field's training step, the
-forward and backward of `stage_loss("field", ...)` over the full blind horizon
-(no curriculum, no optimiser step), on real frames of its world:
+The matmul rate: `a @ b` of two n x n matrices (--matmul-n: 2048 on the CPU, 8192 on CUDA),
+GFLOP/s = 2 n^3 / t, at each thread count; on CUDA the TF32 rate when cuDNN may use TF32, with
+--amp the bf16 rate. It is timed again once in every round of the repeats, beside the steps, and
+the best of all is the reference (`matmul_reference_gflops`): the shared machine's speed drifts.
+The step: forward and backward of `stage_loss("field", ...)` over the full blind horizon (no
+optimiser step) on real frames of ballistic and arm_quick (quick preset) and arm_paper (45 x 120,
+--paper). `lateral_conv_forward` times the convolution K alone, S times, in the state's layout.
 
-    ballistic    16 channels, 32 x 32, batch 16 x 50 frames  (quick preset, Exp. 1)
-    arm_quick    32 channels, 23 x 60, batch 4 x 24 frames   (quick preset, Exp. 2-3 world model)
-    arm_paper    32 channels, 45 x 120, batch 8 x 50 frames  (paper size, with --paper)
-
-FLOPs are counted analytically (multiply-adds count 2; element-wise work is left out).
-With B the batch, T the frames, S = T - 1 the updates, C the channels, k = 7 the lateral
-kernel, k_in = 7 the input kernel, n_in = min(n_observed, S) the observed frames and H x W
-the frame:
+FLOPs are counted analytically (multiply-adds count 2; element-wise work is left out), with B the
+batch, T the frames, S = T - 1 the updates, C the channels, k = 7 the lateral kernel, k_in = 7 the
+input kernel, n_in = min(n_observed, S) the observed frames and H x W the frame:
 
     lateral  L = 2 B S C^2 k^2 H W       the C x C, 7 x 7 convolution K, once per update
     input    I = 2 B n_in C k_in^2 H W   W_in on the observed frames
     readout  R = 2 B S C H W             the 1 x 1 readout W_out
     forward  = L + I + R
-    step     = 3 L + 2 I + 3 R           backward: grad of input and weight for K and W_out
-                                         (2x forward), grad of the weight only for W_in
-                                         (the frames need none)
+    step     = 3 L + 2 I + 3 R           backward: input and weight grads for K and W_out, weight only for W_in
 
-The lateral convolution is over 99% of it (`lateral_share`). GFLOP/s = step FLOPs / seconds per step, and
-`ratio_to_matmul` divides that by the matmul rate at the same thread count (on CUDA by
-the TF32 rate when cuDNN may use TF32 for convolutions, its default; with --amp by the
-bf16 rate). That matmul rate is the best of its measurement at the start and of one more
-matmul timed in every round of the repeats, beside the steps (`matmul_reference_gflops`
-per config and thread count): the machine may be shared and its speed drifts, and a
-reference taken only once, at a fast or a slow moment, would bias every ratio.
-`lateral_conv_forward` times the convolution K alone, S times over a (B, C, H, W) map in
-the state's layout, to separate the kernel's own speed from the rest of the step.
+GFLOP/s = step FLOPs / seconds per step; `ratio_to_matmul` divides it by the reference.
 
-Levers, each timed side by side with the plain (`eager`) step at every thread count,
-the repeats interleaved so that the shared machine's noise falls on all alike:
+Variants, timed side by side with the plain step (`eager`), their repeats interleaved; for a
+choice the model keeps, its speed-up is the variant's time over eager's:
 
-    contiguous      the field state in the contiguous (NCHW) layout, where NeuralField now keeps
-                    it in channels_last on the CPU (`state_memory_format`): the speed-up of
-                    that kept layout is contiguous's time over eager's
-    channels_last_weights  the model's weights in channels_last too, beside the state
-    compile         (--compile) torch.compile of NeuralField.update, the one update the
-                    rollout loops over, compiled again for each thread count (compiled
-                    CPU kernels fix theirs); its compile time (the first step, minus a
-                    plain step) is reported apart, and is shorter when inductor's on-disk
-                    cache already holds the kernels from an earlier run; a failure is
-                    reported and skipped
-    threads         torch.set_num_threads for each of --threads (CPU; default 1 2)
+    contiguous             the state in NCHW, where NeuralField keeps it channels_last on the CPU
+    channels_last_weights  the weights in channels_last too, beside the state
+    compile                (--compile) torch.compile of NeuralField.update; compile time reported apart
+    euler_full             (--tried) h + (dt/tau)(drive - h), where NeuralField.update takes h = drive at dt/tau = 1
+    readout_after          (--tried) the readout once over all states stacked after the loop, not inside it
+    former                 (--tried) contiguous and readout_after together: the rollout before both changes
 
-With --tried, six more, to measure levers against the plain step:
-
-    euler_full      the field's update as the full Euler step h + (dt/tau)(drive - h) even
-                    at dt/tau = 1, where NeuralField.update now takes h = drive: the speed-up
-                    of that kept shortcut is euler_full's time over eager's
-    fused_backward  the whole lateral recurrence as one torch.autograd.Function whose
-                    backward runs the recurrence in reverse, computing only the input
-                    gradient per step and the kernel's gradient once, as one convolution
-                    weight-gradient over all B x S maps (instead of one per step)
-    readout_after   the readout W_out once over all states after the loop (stacked into one
-                    (B, S, C, H, W) tensor), as NeuralField.rollout did before it read out
-                    each state inside the loop: the speed-up of that kept change is
-                    readout_after's time over eager's
-    former          both at once: the contiguous state and the readout after the loop, the
-                    rollout as it was before these two changes
-    fft             the lateral convolution through the FFT (rfft2 of the zero-padded map,
-                    a C x C complex product per frequency, irfft2, crop): about 6x fewer
-                    FLOPs than the direct 7 x 7 convolution at these sizes
-    readout_linear  the 1 x 1 readout W_out as F.linear over the channels of the state's
-                    NHWC view (it is channels_last on the CPU) instead of a convolution
-
---amp runs the step under torch.autocast with bfloat16. Timings synchronise CUDA before
-and after every step. Prints one JSON object.
+--threads sets torch's thread count (CPU; default 1 2); --amp runs the step under bfloat16
+autocast; CUDA is synchronised around every step. Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -104,10 +65,6 @@ CONFIGS = {
     "arm_quick": ("quick", "catching", "arm", None, None),
     "arm_paper": ("paper", "catching", "arm", 8, None),
 }
-
-
-
-
 
 
 def field_flops(B: int, T: int, C: int, H: int, W: int, k: int, k_in: int, n_observed: int) -> dict:
@@ -144,106 +101,6 @@ def matmul_rate(n: int, repeat: int, device: torch.device, dtype: torch.dtype = 
     finally:
         if device.type == "cuda":
             torch.backends.cuda.matmul.allow_tf32 = previous
-
-
-class _LateralRecurrence(torch.autograd.Function):
-    """hs[:, t] = g_t * ((1 - a) h_t + a (K * relu(h_t) + d_t)), h_0 = 0: the field's rollout states.
-
-    drive_in (B, n_in, C, H, W), gates (B, S, C) or None, weight K (C, C, k, k) -> hs (B, S, C, H, W).
-    The backward computes the kernel's gradient once over all B x S maps.
-    """
-
-    @staticmethod
-    def forward(ctx, drive_in, gates, weight, a: float, steps: int):
-        B, n_in, C, H, W = drive_in.shape
-        pad = weight.shape[-1] // 2
-        hs = drive_in.new_empty(B, steps, C, H, W)
-        pre = drive_in.new_empty(B, steps, C, H, W) if gates is not None else None
-        for t in range(steps):
-            if t == 0:  # h_0 = 0
-                new = a * drive_in[:, 0] if n_in else drive_in.new_zeros(B, C, H, W)
-            else:
-                drive = F.conv2d(F.relu(hs[:, t - 1]), weight, padding=pad)  # (B, C, H, W)
-                if t < n_in:
-                    drive += drive_in[:, t]
-                new = drive if a == 1.0 else torch.lerp(hs[:, t - 1], drive, a)
-            if gates is not None:
-                pre[:, t] = new
-                new = new * gates[:, t, :, None, None]
-            hs[:, t] = new
-        ctx.save_for_backward(hs, pre, gates, weight)
-        ctx.a, ctx.n_in = a, n_in
-        return hs
-
-    @staticmethod
-    def backward(ctx, grad_hs):
-        hs, pre, gates, weight = ctx.saved_tensors
-        a, n_in = ctx.a, ctx.n_in
-        B, S = hs.shape[:2]
-        pad = weight.shape[-1] // 2
-        u = torch.empty_like(hs)  # gradient of each step's value before gating
-        grad_gates = hs.new_empty(B, S, hs.shape[2]) if gates is not None else None
-        delta = grad_hs[:, S - 1]
-        for t in range(S - 1, -1, -1):
-            if gates is not None:
-                grad_gates[:, t] = (delta * pre[:, t]).sum((-1, -2))
-                delta = delta * gates[:, t, :, None, None]
-            u[:, t] = delta
-            if t == 0:
-                break
-            h = hs[:, t - 1]
-            back = torch.ops.aten.convolution_backward(delta, h, weight, None, [1, 1], [pad, pad], [1, 1], False,
-                                                       [0, 0], 1, [True, False, False])[0] * (h > 0)
-            delta = grad_hs[:, t - 1] + (back if a == 1.0 else (1 - a) * delta + a * back)
-        au = u if a == 1.0 else u * a
-        grad_w = None
-        if S > 1:
-            grad_w = torch.nn.grad.conv2d_weight(F.relu(hs[:, :S - 1]).flatten(0, 1), weight.shape,
-                                                 au[:, 1:].flatten(0, 1), padding=pad)
-        return au[:, :n_in], grad_gates, grad_w, None, None
-
-
-def _fused_rollout(model, frames, motors=None, n_observed=3, return_states=False):
-    """NeuralField.rollout with the recurrence as one _LateralRecurrence."""
-    B, T = frames.shape[:2]
-    n_in = min(n_observed, T - 1)
-    drive_in = model.input(frames[:, :n_in].flatten(0, 1)).unflatten(0, (B, n_in))  # (B, n_in, C, H, W)
-    gates = None
-    if model.motor_dim:
-        ones = motors.new_ones(B, T - 1, model.channels - model.motor_dim)
-        gates = torch.cat([motors[:, :T - 1], ones], dim=2)  # (B, T-1, C)
-    hs = _LateralRecurrence.apply(drive_in, gates, model.lateral.weight, model.dt_over_tau, T - 1)
-    preds = model.readout(hs.flatten(0, 1)).unflatten(0, (B, T - 1))  # (B, T-1, 1, H, W)
-    return (preds, hs) if return_states else preds
-
-
-class _FFTLateral(torch.nn.Module):
-    """The zero-padded 7 x 7 lateral convolution K computed through the FFT (same result to ~1e-6)."""
-
-    def __init__(self, conv: torch.nn.Conv2d, height: int, width: int):
-        super().__init__()
-        self.conv, self.height, self.width = conv, height, width
-
-    def forward(self, x):
-        k = self.conv.kernel_size[0]
-        p, Hp, Wp = k // 2, self.height + k - 1, self.width + k - 1
-        # conv2d is a cross-correlation: a convolution with the flipped kernel.
-        kernel = torch.fft.rfft2(self.conv.weight.flip(-1, -2), s=(Hp, Wp))  # (C_out, C_in, Hp, Wp//2+1)
-        X = torch.fft.rfft2(x, s=(Hp, Wp))  # (B, C_in, Hp, Wp//2+1)
-        Y = torch.einsum("bihw,oihw->bohw", X, kernel)  # (B, C_out, Hp, Wp//2+1)
-        return torch.fft.irfft2(Y, s=(Hp, Wp))[..., p:p + self.height, p:p + self.width]
-
-
-class _LinearReadout(torch.nn.Module):
-    """The 1 x 1 readout W_out as F.linear over the channels of the (channels_last) state's NHWC view."""
-
-    def __init__(self, conv: torch.nn.Conv2d):
-        super().__init__()
-        self.conv = conv
-
-    def forward(self, h):
-        w = self.conv.weight.flatten(1)  # (1, C)
-        return F.linear(h.permute(0, 2, 3, 1), w, self.conv.bias).permute(0, 3, 1, 2)  # (B, 1, H, W)
 
 
 def _readout_after_rollout(model, frames, motors=None, n_observed=3, return_states=False):
@@ -299,13 +156,6 @@ class Case:
             model.update = torch.compile(model.update)
         elif variant == "euler_full":
             model.update = types.MethodType(_euler_full_update, model)
-        elif variant == "fused_backward":
-            model.rollout = types.MethodType(_fused_rollout, model)
-        elif variant == "readout_linear":
-            model.readout = _LinearReadout(model.readout)
-        elif variant == "fft":
-            _, H, W = model.frame_shape
-            model.lateral = _FFTLateral(model.lateral, H, W)
         self.model = model
 
     def step(self) -> None:
@@ -449,9 +299,10 @@ def main() -> None:
     parser.add_argument("--no-layouts", action="store_true",
                         help="skip the layout variants (contiguous, channels_last_weights)")
     parser.add_argument("--tried", action="store_true",
-                        help="also the levers measured against the plain step: euler_full, readout_after, "
-                             "former, fused_backward, fft, readout_linear")
-    parser.add_argument("--variants", nargs="+", default=None,
+                        help="also the alternatives of the kept changes: euler_full, readout_after, former")
+    parser.add_argument("--variants", nargs="+", default=None, metavar="VARIANT",
+                        choices=("eager", "contiguous", "channels_last_weights", "compile", "euler_full",
+                                 "readout_after", "former"),
                         help="exactly these variants beside eager (instead of the flags' selection)")
     parser.add_argument("--paper", action="store_true", help="also the paper-size arm field (45 x 120)")
     parser.add_argument("--paper-batch", type=int, default=8)
@@ -466,7 +317,7 @@ def main() -> None:
     configs = args.configs or (["ballistic", "arm_quick"] + (["arm_paper"] if args.paper else []))
     variants = ["eager"] + ([] if args.no_layouts else ["contiguous", "channels_last_weights"]) \
         + (["compile"] if args.compile else []) \
-        + (["euler_full", "readout_after", "former", "fused_backward", "fft", "readout_linear"] if args.tried else [])
+        + (["euler_full", "readout_after", "former"] if args.tried else [])
     if args.variants:
         variants = ["eager"] + [v for v in args.variants if v != "eager"]
     n = args.matmul_n or (2048 if device.type == "cpu" else 8192)
