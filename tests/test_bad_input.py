@@ -43,6 +43,7 @@ from nfwm import checkpoint, config
 from nfwm import data as datasets
 from nfwm.cli import main
 from nfwm.models import MODELS, build_model
+from nfwm.runs import run_dir_for
 from nfwm.sweep import SWEEP_DEFAULTS
 from nfwm.worlds import make_world
 from reliability_log import reliability  # noqa: F401  (the fixture)
@@ -506,7 +507,7 @@ def test_unknown_extra_key_of_the_prediction_experiment_is_refused(capsys, tmp_p
 # Damaged and foreign checkpoints: refused, never replaced.
 
 def run_dir(runs: Path, experiment="prediction", world="ballistic", model="neural_field", seed=0) -> Path:
-    return runs / experiment / world / model / f"seed{seed}"
+    return run_dir_for(runs, experiment, world, model, seed)
 
 
 @pytest.fixture(scope="module")

@@ -44,6 +44,7 @@ from nfwm import checkpoint
 from nfwm import data as datasets
 from nfwm.analysis import macros
 from nfwm.io import read_jsonl
+from nfwm.runs import run_dir_for
 from reliability_log import reliability  # noqa: F401  (the fixture)
 from test_report import build_runs
 
@@ -387,7 +388,7 @@ def assert_same_tree(a, b, where: str) -> None:
 
 
 def run_dir_of(runs: Path, experiment="prediction", world="ballistic", model="neural_field", seed=0) -> Path:
-    return runs / experiment / world / model / f"seed{seed}"
+    return run_dir_for(runs, experiment, world, model, seed)
 
 
 def checkpoint_step(path: Path) -> int:

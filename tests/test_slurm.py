@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from nfwm.io import read_jsonl
+from nfwm.runs import run_dir_for
 from test_sweep import PRESET, calls_of, cli_command, write_fake_train
 
 pytestmark = [pytest.mark.slurm, pytest.mark.slow]
@@ -130,7 +131,7 @@ def test_slurm_sweep_with_the_real_train_command_then_the_report(tmp_path, slurm
     assert out.returncode == 0, out.stdout + out.stderr
     for model in ("neural_field", "vae_lstm"):
         for seed in (0, 1):
-            run_dir = runs / "prediction" / "ballistic" / model / f"seed{seed}"
+            run_dir = run_dir_for(runs, "prediction", "ballistic", model, seed)
             metrics = json.loads((run_dir / "metrics.json").read_text())
             assert metrics["model"] == model and metrics["experiment"] == "prediction" and metrics["seed"] == seed
             assert (run_dir / "rollouts.npz").stat().st_size > 0
