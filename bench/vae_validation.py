@@ -1,9 +1,10 @@
 """How the quick preset's VAE-LSTM recipe was chosen: blind MSE on validation sequences.
 
-    python bench/vae_validation.py                                             # the quick preset as it is
-    python bench/vae_validation.py --set train.steps=400 --set model.kwargs.latent_loss_weight=1.0
+    python bench/vae_validation.py                                  # the quick preset's vae_lstm as it is
+    python bench/vae_validation.py --model vae_lstm_pixel --set train.steps=400
 
-Trains the VAE-LSTM on ballistic seed 0 with the quick preset (plus `--set` overrides,
+Trains a VAE-LSTM (`--model`: vae_lstm, the latent-loss LSTM stage, or vae_lstm_pixel)
+on ballistic seed 0 with the quick preset (plus `--set` overrides,
 as `nfwm train` takes them) through `nfwm.training.fit`, one thread, and evaluates it on
 `--n-val` sequences of seed `--val-seed` (4242), a seed neither the training data nor the
 test set (nfwm.data.TEST_SEED) uses. Prints one JSON object: the blind MSE, the VAE's
@@ -31,17 +32,18 @@ from nfwm.training import fit
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", choices=["vae_lstm", "vae_lstm_pixel"], default="vae_lstm")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--val-seed", type=int, default=4242)
     ap.add_argument("--n-val", type=int, default=128)
     args = ap.parse_args()
-    cfg = resolve("quick", "prediction", "ballistic", "vae_lstm", seed=0,
+    cfg = resolve("quick", "prediction", "ballistic", args.model, seed=0,
                   overrides=["train.threads=1", *args.overrides])
     world, train = datasets.dataset("ballistic", cfg.data.n_train, cfg.data.seq_len, cfg.seed)
     _, val = datasets.dataset("ballistic", args.n_val, cfg.data.seq_len, args.val_seed)
     n_obs = cfg.data.n_observed
     torch.manual_seed(cfg.seed)
-    model = build_model("vae_lstm", frame_shape=world.frame_shape, motor_dim=0, **cfg.model.kwargs)
+    model = build_model(args.model, frame_shape=world.frame_shape, motor_dim=0, **cfg.model.kwargs)
 
     @torch.no_grad()
     def val_eval(m) -> dict:

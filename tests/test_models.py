@@ -150,9 +150,10 @@ def test_fresh_field_activity_stays_bounded_over_a_40_step_blind_rollout(setting
 
 # ---- VAE-LSTM stages ---------------------------------------------------------------------
 
+@pytest.mark.parametrize("name", ["vae_lstm", "vae_lstm_pixel"])
 @pytest.mark.parametrize("setting", [BALLISTIC, ARM], ids=["ballistic", "arm"])
-def test_lstm_stage_leaves_the_vae_bit_identical(setting):
-    model = make("vae_lstm", setting)
+def test_lstm_stage_leaves_the_vae_bit_identical(setting, name):
+    model = make(name, setting)
     frames, motors = sample(setting, batch=2, steps=6)
     vae = {k: v.clone() for k, v in model.state_dict().items() if k.startswith(("encoder.", "decoder."))}
     lstm = {k: v.clone() for k, v in model.state_dict().items() if k.startswith(("lstm.", "head."))}
@@ -165,14 +166,33 @@ def test_lstm_stage_leaves_the_vae_bit_identical(setting):
     assert all(torch.equal(after[k], v) for k, v in vae.items())
     assert all(p.grad is None for p in list(model.encoder.parameters()) + list(model.decoder.parameters()))
     assert any(not torch.equal(after[k], v) for k, v in lstm.items())
-    assert "blind_mse" in logs and "latent_mse" not in logs  # the latent loss is off by default
-    weighted = make("vae_lstm", setting, latent_loss_weight=1.0)
-    loss, logs = weighted.stage_loss("lstm", frames, motors, n_observed=3)
-    assert set(logs) >= {"blind_mse", "latent_mse"}
+    assert set(logs) == ({"latent_mse"} if name == "vae_lstm" else {"blind_mse"})
+
+
+@pytest.mark.parametrize("setting", [BALLISTIC, ARM], ids=["ballistic", "arm"])
+def test_default_lstm_stage_is_teacher_forced_next_latent_mse(setting):
+    """The paper's LSTM stage: it reads the encoder's mean of every true frame and is scored on
+    the next one's; decoding nothing, its loss does not depend on the decoder at all."""
+    model = make("vae_lstm", setting)
+    assert model.hparams["lstm_loss"] == "latent"
     with torch.no_grad():
-        z_true = weighted.encode(frames[:, 3:].flatten(0, 1)).unflatten(0, frames.shape[:1] + (frames.shape[1] - 3,))
-        _, z_hat = weighted.latent_rollout(frames, motors, 3)
-    assert logs["latent_mse"] == pytest.approx(float(((z_hat[:, 2:] - z_true) ** 2).mean()), rel=1e-5)
+        model.head.weight.normal_(0, 0.1)  # a head that moves the latent, so the LSTM's output shows
+    frames, motors = sample(setting, batch=2, steps=6)
+    loss, logs = model.stage_loss("lstm", frames, motors, n_observed=3)
+    with torch.no_grad():
+        z = model.encode(frames.flatten(0, 1)).unflatten(0, frames.shape[:2])  # (B, T, Z)
+        state, z_hat = model.init_state(2), []
+        for t in range(frames.shape[1] - 1):  # teacher forcing: the true latent at every step
+            state = model.lstm_step(state, z[:, t], motors[:, t] if motors is not None else None)
+            z_hat.append(state[2])
+        expected = ((torch.stack(z_hat, 1) - z[:, 1:]) ** 2).mean()
+    assert logs["latent_mse"] == pytest.approx(float(expected), rel=1e-5)
+    assert loss.item() == pytest.approx(float(expected), rel=1e-5)
+    with torch.no_grad():
+        model.decoder.fc.weight.add_(1.0)  # the frozen decoder plays no part in the latent loss
+    assert model.stage_loss("lstm", frames, motors, n_observed=3)[0].item() == pytest.approx(float(expected), rel=1e-5)
+    with pytest.raises(ValueError, match="lstm_loss"):
+        make("vae_lstm", setting, lstm_loss="frames")
 
 
 def test_vae_stage_trains_only_the_vae():
@@ -276,15 +296,15 @@ def test_field_state_stays_channels_last_on_the_cpu_and_the_layout_changes_nothi
 def test_motors_reach_the_prediction(name):
     model = make(name, ARM)
     frames, motors = sample(ARM, batch=2, steps=5)
-    if name == "vae_lstm":  # its head starts at zero: give it weights so the LSTM's output shows
+    if name.startswith("vae_lstm"):  # its head starts at zero: give it weights so the LSTM's output shows
         torch.nn.init.normal_(model.head.weight, std=0.1)
     a = model.rollout(frames, motors, n_observed=2)
     b = model.rollout(frames, motors * 0.5, n_observed=2)
     assert not torch.allclose(a[:, 1:], b[:, 1:])
 
 
-@pytest.mark.parametrize("name", sorted(MODELS))
-def test_single_stage_loss_is_the_blind_mse_at_any_length(name):
+@pytest.mark.parametrize("name", sorted(set(MODELS) - {"vae_lstm"}))  # its last stage is on latents
+def test_last_stage_loss_is_the_blind_mse_at_any_length(name):
     model = make(name, BALLISTIC)
     for steps in (4, 9):  # a curriculum may shorten the sequences
         frames, _ = sample(BALLISTIC, batch=2, steps=steps)

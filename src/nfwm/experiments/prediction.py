@@ -10,7 +10,8 @@ the rest blind. One run = one world x one model x one seed:
             trivial references (an empty frame; the last observed frame held still), and
             the failure-mode analysis: the centroid of each predicted frame, its
             displacement between consecutive blind steps (mean, median, 95th percentile,
-            max) and the teleport rate per frame and per sequence at 3.0 px
+            max) and the teleport rate per frame and per sequence at 3.0 px; for a VAE,
+            its held-out reconstruction MSE beside the empty frame's
 
 Outputs in the run directory: `config.toml`, `world_model/` (checkpoint.pt and the
 training curve metrics.jsonl), `rollouts.npz` and, last, `metrics.json`.
@@ -49,6 +50,22 @@ def predict(model, frames: torch.Tensor, motors, n_observed: int, device, batch:
         out.append(model.rollout(f, m, n_observed).float().cpu())
     model.train()
     return torch.cat(out)
+
+
+@torch.no_grad()
+def reconstruction(model, frames: torch.Tensor, device, batch: int = EVAL_BATCH) -> dict:
+    """A VAE's held-out reconstruction: MSE of decode(encode(frame)) over every frame of frames
+    (N, T, 1, H, W), the empty frame's MSE on the same frames, and their ratio (the VAE is sharp
+    when the ratio is small; at 1 it draws nothing)."""
+    model.eval()
+    flat = frames.flatten(0, 1)  # (N T, 1, H, W)
+    sq = 0.0
+    for i in range(0, len(flat), batch * 8):
+        x = flat[i:i + batch * 8].to(device)
+        sq += float(((model.decode(model.encode(x)).float() - x) ** 2).sum())
+    model.train()
+    mse, empty = sq / flat.numel(), float((flat ** 2).mean())
+    return {"mse": mse, "empty_frame_mse": empty, "ratio": mse / empty if empty > 0 else float("nan")}
 
 
 def evaluate(preds: torch.Tensor, frames: torch.Tensor, n_observed: int) -> dict:
@@ -130,6 +147,8 @@ def _finish(cfg: RunConfig, run_dir: Path, model, test, train_logs: dict, t_data
         displacements=metrics.displacements(blind_pred.numpy()),  # (N, T - n_obs - 1)
         n_observed=np.int64(n_obs),
     )
+    if hasattr(model, "encode") and hasattr(model, "decode"):  # a VAE: how sharp its frames are
+        result["vae_reconstruction"] = reconstruction(model, test.frames, device)
     t_eval = time.perf_counter() - t1
     out = {
         "experiment": cfg.experiment, "world": cfg.world, "model": cfg.model.name, "seed": cfg.seed,

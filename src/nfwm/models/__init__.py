@@ -14,11 +14,12 @@ from torch import nn
 from .base import WorldModel, blind_mse
 from .conv_lstm import ConvLSTM
 from .neural_field import NeuralField
-from .vae_lstm import VAELSTM
+from .vae_lstm import VAELSTM, VAELSTMPixel
 
 MODELS: dict[str, type[WorldModel]] = {
     "neural_field": NeuralField,
     "vae_lstm": VAELSTM,
+    "vae_lstm_pixel": VAELSTMPixel,
     "conv_lstm": ConvLSTM,
 }
 
@@ -35,4 +36,5 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-__all__ = ["MODELS", "WorldModel", "NeuralField", "VAELSTM", "ConvLSTM", "build_model", "count_parameters", "blind_mse"]
+__all__ = ["MODELS", "WorldModel", "NeuralField", "VAELSTM", "VAELSTMPixel", "ConvLSTM", "build_model",
+           "count_parameters", "blind_mse"]

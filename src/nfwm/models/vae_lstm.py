@@ -1,13 +1,21 @@
-"""The VAE-LSTM baseline (Ha and Schmidhuber style): a latent-vector world model.
+"""The VAE-LSTM baseline (Ha and Schmidhuber's World Models): a latent-vector world model.
 
     encoder:  frame (1, H, W) -> three 4x4 stride-2 convs (32, 64, 144 maps) -> dense -> mu, log var (32)
     LSTM:     [z_t, m_t] -> hidden (240) -> z^_{t+1} = z_t + dense(hidden)
     decoder:  z (32) -> dense -> three 4x4 stride-2 transposed convs -> frame (1, H, W), linear
 
 Trained in two stages, as in the paper: first the VAE on single frames, then the
-LSTM on the frozen VAE. While the model observes (t < n_observed) the LSTM reads
-the encoder's mean latent of the true frame; once blind it reads its own
-previous prediction, so a blind rollout never touches a frame.
+LSTM with the VAE frozen. The LSTM stage has two losses (`lstm_loss`):
+
+    "latent"  the paper's (World Models'): teacher-forced next-latent MSE. The LSTM reads
+              the encoder's mean latent of every true frame and predicts the next one,
+              MSE(z^_{t+1}, mu(frame_{t+1})); no frame is decoded while training.
+    "pixel"   the blind rollout's frame MSE through the frozen decoder (the `vae_lstm_pixel`
+              variant): the LSTM feeds back its own latents and is scored on the decoded frames.
+
+Either way a rollout reads the encoder's mean latent of the true frame while the model
+observes (t < n_observed), then its own previous prediction, and decodes every predicted
+latent with the frozen decoder: a blind rollout never touches a frame.
 
 The dense layers between the flattened conv features and the latent are where
 most parameters sit (about 850K at 32 x 32, 1.7M at 45 x 120): the contrast the
@@ -24,6 +32,8 @@ from torch.nn import functional as F
 from .base import WorldModel, blind_mse
 
 CONV_CHANNELS = (32, 64, 144)
+LSTM_LOSSES = ("latent", "pixel")
+"""The losses of the LSTM stage (see the module docstring)."""
 
 
 def _conv_out(size: int) -> int:
@@ -89,8 +99,7 @@ class VAELSTM(WorldModel):
         latent_dim: int = 32,
         hidden_dim: int = 240,
         beta: float = 1e-3,
-        latent_loss_weight: float = 0.0,
-        frame_loss_weight: float = 1.0,
+        lstm_loss: str = "latent",
         vae_frames_per_sequence: int = 4,
     ):
         """
@@ -100,12 +109,8 @@ class VAELSTM(WorldModel):
         hidden_dim: LSTM hidden size.
         beta: stage "vae" loss = MSE per pixel + beta * KL(q(z|x) || N(0, I)) / (H W),
             i.e. beta weighs KL nats per pixel against squared error per pixel.
-        latent_loss_weight: stage "lstm": weight of MSE(predicted latent, encoder mean of the true frame).
-            0 by default: the LSTM is trained on the pixel loss alone, the loss the paper reports
-            for both models. With weight 1 the latent term (about 0.4) swamped the frame term
-            (about 0.003) and the LSTM settled near a still latent (docs/models.md).
-        frame_loss_weight: stage "lstm": weight of the blind-step frame MSE through the frozen decoder
-            (0 skips decoding: the cheapest stage "lstm").
+        lstm_loss: stage "lstm": "latent" (teacher-forced next-latent MSE, the paper's) or "pixel"
+            (the blind rollout's frame MSE through the frozen decoder).
         vae_frames_per_sequence: stage "vae" trains on this many frames drawn at random from each
             sequence (0: every frame). Frames of one sequence are nearly alike, so a few per
             sequence cost a fraction of the time for the same reconstruction.
@@ -114,19 +119,16 @@ class VAELSTM(WorldModel):
         for name, v in (("latent_dim", latent_dim), ("hidden_dim", hidden_dim)):
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-        weights = (("beta", beta), ("latent_loss_weight", latent_loss_weight), ("frame_loss_weight", frame_loss_weight))
-        for name, v in weights:
-            if not v >= 0:
-                raise ValueError(f"{name} must be >= 0, got {v!r}")
+        if not beta >= 0:
+            raise ValueError(f"beta must be >= 0, got {beta!r}")
+        if lstm_loss not in LSTM_LOSSES:
+            raise ValueError(f"lstm_loss must be one of {LSTM_LOSSES}, got {lstm_loss!r}")
         if not isinstance(vae_frames_per_sequence, int) or vae_frames_per_sequence < 0:
             raise ValueError(f"vae_frames_per_sequence must be an integer >= 0, got {vae_frames_per_sequence!r}")
-        if latent_loss_weight == 0 and frame_loss_weight == 0:
-            raise ValueError("latent_loss_weight and frame_loss_weight cannot both be 0")
         self.hparams = dict(frame_shape=self.frame_shape, motor_dim=motor_dim, latent_dim=latent_dim,
-                            hidden_dim=hidden_dim, beta=beta, latent_loss_weight=latent_loss_weight,
-                            frame_loss_weight=frame_loss_weight, vae_frames_per_sequence=vae_frames_per_sequence)
-        self.latent_dim, self.hidden_dim, self.beta = latent_dim, hidden_dim, float(beta)
-        self.latent_loss_weight, self.frame_loss_weight = float(latent_loss_weight), float(frame_loss_weight)
+                            hidden_dim=hidden_dim, beta=beta, lstm_loss=lstm_loss,
+                            vae_frames_per_sequence=vae_frames_per_sequence)
+        self.latent_dim, self.hidden_dim, self.beta, self.lstm_loss = latent_dim, hidden_dim, float(beta), lstm_loss
         self.vae_frames_per_sequence = vae_frames_per_sequence
         self.encoder = Encoder(self.frame_shape, latent_dim)
         self.decoder = Decoder(self.encoder, latent_dim)
@@ -219,7 +221,8 @@ class VAELSTM(WorldModel):
         return list(self.lstm.parameters()) + list(self.head.parameters())
 
     def stage_loss(self, stage: str, frames: Tensor, motors: Tensor | None, n_observed: int):
-        """Stage "vae": VAE loss over every frame. Stage "lstm": blind latent and frame MSE on the frozen VAE."""
+        """Stage "vae": the VAE loss over frames drawn from each sequence. Stage "lstm", the VAE frozen:
+        the teacher-forced next-latent MSE ("latent") or the blind rollout's frame MSE ("pixel")."""
         self._check_stage(stage)
         B, T = self.check_inputs(frames, motors, n_observed)
         if stage == "vae":
@@ -228,22 +231,35 @@ class VAELSTM(WorldModel):
                 pick = torch.rand(B, T, device=frames.device).argsort(dim=1)[:, :k]  # (B, k) distinct steps
                 frames = frames[torch.arange(B, device=frames.device)[:, None], pick]  # (B, k, 1, H, W)
             return self.vae_loss(frames.flatten(0, 1))
+        if self.lstm_loss == "latent":
+            latent = self.teacher_forced_latent_mse(frames, motors)
+            return latent, {"latent_mse": latent.item()}
         _, z_hat = self.latent_rollout(frames, motors, n_observed)
-        n = n_observed
-        loss, logs = z_hat.new_zeros(()), {}
-        if self.latent_loss_weight > 0:
-            # The encoder's mean of every blind frame: the latent targets (computed only when trained on).
-            with torch.no_grad():
-                z_true = self.encode(frames[:, n:].flatten(0, 1)).unflatten(0, (B, T - n))  # (B, T - n, Z)
-            latent = F.mse_loss(z_hat[:, n - 1:], z_true)
-            logs["latent_mse"] = latent.item()
-            loss = loss + self.latent_loss_weight * latent
-        if self.frame_loss_weight > 0:
-            # The frame loss flows back through the decoder to the LSTM, but with the
-            # decoder's weights detached: they receive no gradient and stay frozen.
-            frozen = {k: v.detach() for k, v in self.decoder.named_parameters()}
-            preds = functional_call(self.decoder, frozen, (z_hat.flatten(0, 1),)).unflatten(0, (B, T - 1))
-            frame = blind_mse(preds, frames, n)
-            loss = loss + self.frame_loss_weight * frame
-            logs["blind_mse"] = frame.item()
-        return loss, logs
+        # The frame loss flows back through the decoder to the LSTM, but with the
+        # decoder's weights detached: they receive no gradient and stay frozen.
+        frozen = {k: v.detach() for k, v in self.decoder.named_parameters()}
+        preds = functional_call(self.decoder, frozen, (z_hat.flatten(0, 1),)).unflatten(0, (B, T - 1))
+        frame = blind_mse(preds, frames, n_observed)
+        return frame, {"blind_mse": frame.item()}
+
+    def teacher_forced_latent_mse(self, frames: Tensor, motors: Tensor | None) -> Tensor:
+        """MSE(z^_{t+1}, mu(frame_{t+1})) over t < T-1, the LSTM reading mu(frame_t) at every step."""
+        B, T = frames.shape[:2]
+        with torch.no_grad():  # the frozen encoder: the targets and inputs carry no gradient
+            z_true = self.encode(frames.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, Z)
+        state = self.init_state(B, frames.device)
+        z_hat = []
+        for t in range(T - 1):
+            state = self.lstm_step(state, z_true[:, t], motors[:, t] if self.motor_dim else None)
+            z_hat.append(state[2])
+        return F.mse_loss(torch.stack(z_hat, dim=1), z_true[:, 1:].to(state[2].dtype))  # (B, T-1, Z) each
+
+
+class VAELSTMPixel(VAELSTM):
+    """The VAE-LSTM with the pixel-loss LSTM stage (`lstm_loss="pixel"`): the LSTM is trained on
+    the blind rollout's decoded frames, the loss the paper reports for its models."""
+
+    name = "vae_lstm_pixel"
+
+    def __init__(self, *args, lstm_loss: str = "pixel", **kwargs):
+        super().__init__(*args, lstm_loss=lstm_loss, **kwargs)

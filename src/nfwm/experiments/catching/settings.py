@@ -13,7 +13,7 @@ PHYSICS = "physics"
 # The paper's own physics baseline: the true simulator, scored by a catch predictor on real frames.
 PHYSICS_PREDICTOR = "physics_predictor"
 PHYSICS_MODELS = (PHYSICS, PHYSICS_PREDICTOR)
-WORLD_MODELS = ("neural_field", "vae_lstm", "conv_lstm")
+WORLD_MODELS = ("neural_field", "vae_lstm", "vae_lstm_pixel", "conv_lstm")
 # The catch predictor's held-out episodes: a fixed seed beside nfwm.data's held-out ones, which
 # no training set reaches (those use derive_seed of the run's small seed).
 CATCH_TEST_SEED = datasets.TEST_SEED + 17
