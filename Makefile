@@ -10,6 +10,8 @@ PY     := $(VENV)/bin/python
 # their own build first (see README); pip then keeps it, since nfwm needs torch>=2.3.
 TORCH_PIN ?= torch==2.13.0
 PYTEST_ARGS ?=
+# `make reproduce SEEDS=10` runs the quick grid with the paper's 10 seeds (default: the preset's 3).
+SEEDS ?=
 
 .PHONY: test test-fast lint reproduce bench clean venv
 
@@ -32,7 +34,7 @@ test-fast: $(VENV)/.installed
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 reproduce: $(VENV)/.installed
-	$(VENV)/bin/nfwm reproduce --preset quick --runs runs --jobs 2
+	$(VENV)/bin/nfwm reproduce --preset quick --runs runs --jobs 2 $(if $(SEEDS),--seeds $(SEEDS))
 
 bench: $(VENV)/.installed
 	$(PY) bench/worlds.py

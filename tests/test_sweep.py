@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from nfwm import sweep
+from nfwm.config import load_preset
 from nfwm.io import NfwmError, file_lock, read_jsonl
 
 FAKE_TRAIN = r'''
@@ -139,8 +140,46 @@ def test_grid_reads_the_sweep_table_and_arguments_replace_it():
     assert only[0].run_dir("runs") == Path("runs/catching/arm/neural_field/seed0")
 
 
+def test_skip_leaves_run_groups_out_of_the_grid():
+    preset = {"sweep": {"prediction_models": ["neural_field", "vae_lstm_pixel"], "catching_models": ["physics"],
+                        "skip": ["prediction/puck/vae_lstm_pixel"]}}
+    groups = {(s.experiment, s.world, s.model) for s in sweep.grid(preset)}
+    assert groups == {("prediction", "ballistic", "neural_field"), ("prediction", "puck", "neural_field"),
+                      ("prediction", "ballistic", "vae_lstm_pixel"), ("catching", "arm", "physics")}
+    assert len(sweep.grid(preset, seeds=10)) == 4 * 10
+
+
+def test_the_quick_grid_runs_the_baselines_beyond_the_paper():
+    quick = load_preset("quick")
+    specs = sweep.grid(quick)
+    by = {(s.experiment, s.world): {t.model for t in specs if (t.experiment, t.world) == (s.experiment, s.world)}
+          for s in specs}
+    assert by[("prediction", "ballistic")] == {"neural_field", "vae_lstm", "vae_lstm_pixel", "conv_lstm"}
+    assert by[("prediction", "puck")] == {"neural_field", "vae_lstm", "conv_lstm"}
+    assert by[("catching", "arm")] == {"neural_field", "vae_lstm", "conv_lstm", "physics", "physics_predictor"}
+    assert {s.seed for s in specs} == {0, 1, 2}
+    assert {s.seed for s in sweep.grid(quick, seeds=10)} == set(range(10))
+
+
+def test_make_reproduce_passes_seeds_through():
+    import shutil
+
+    if shutil.which("make") is None:
+        pytest.skip("no make")
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run(["make", "-n", "-C", str(root), "reproduce", "SEEDS=10"], capture_output=True, text=True)
+    line = [ln for ln in out.stdout.splitlines() if "nfwm reproduce" in ln][-1]
+    assert "--preset quick" in line and line.rstrip().endswith("--seeds 10")
+    out = subprocess.run(["make", "-n", "-C", str(root), "reproduce"], capture_output=True, text=True)
+    assert "--seeds" not in [ln for ln in out.stdout.splitlines() if "nfwm reproduce" in ln][-1]
+
+
 @pytest.mark.parametrize("table, named", [
     ({"seed": 3}, "sweep.seed"),
+    ({"skip": "prediction/puck/vae_lstm"}, "sweep.skip"),
+    ({"skip": ["prediction/puck"]}, "sweep.skip"),
+    ({"skip": ["prediction/puck/conv_lstm"]}, "sweep.skip"),  # not a group of this grid
+    ({"skip": ["catching/arm/physics", "catching/arm/physics"]}, "sweep.skip"),
     ({"prediction_world": ["ballistic"]}, "sweep.prediction_world"),
     ({"seeds": 0}, "sweep.seeds"),
     ({"seeds": "3"}, "sweep.seeds"),

@@ -19,8 +19,10 @@ SWEEP_DEFAULTS: dict = {
     "prediction_worlds": ["ballistic", "puck"],
     "prediction_models": ["neural_field", "vae_lstm"],
     "catching_models": ["neural_field", "vae_lstm", "physics"],
+    "skip": [],
 }
-"""The keys of a preset's [sweep] table and their defaults. `seeds` runs seeds 0..seeds-1."""
+"""The keys of a preset's [sweep] table and their defaults. `seeds` runs seeds 0..seeds-1; `skip`
+lists run groups, "experiment/world/model", that the grid leaves out (each must be in it)."""
 
 _NAME = re.compile(r"[A-Za-z0-9_\-]+")
 
@@ -87,9 +89,24 @@ def sweep_settings(preset: dict, name: str = "preset") -> dict:
             raise NfwmError(f"{name}: unknown key 'sweep.{key}' (allowed: {allowed})")
         if key == "seeds":
             out[key] = _check_seeds(value, where)
+        elif key == "skip":
+            out[key] = _check_groups(value, where)
         else:
             out[key] = _check_names(value, where, _allowed_names(key))
     return out
+
+
+def _check_groups(value, where: str) -> list[str]:
+    """A list of distinct "experiment/world/model" names (possibly empty), or an NfwmError naming where."""
+    if not isinstance(value, (list, tuple)):
+        raise NfwmError(f"{where} must be a list of \"experiment/world/model\" names, got {_describe(value)}")
+    for name in value:
+        parts = name.split("/") if isinstance(name, str) else []
+        if len(parts) != 3 or not all(_NAME.fullmatch(p) for p in parts):
+            raise NfwmError(f"{where}: {name!r} is not an \"experiment/world/model\" name")
+    if len(set(value)) != len(value):
+        raise NfwmError(f"{where} lists a name twice: {list(value)}")
+    return list(value)
 
 
 def _allowed_names(key: str) -> tuple[str, ...]:
@@ -109,10 +126,13 @@ def grid(preset: dict, seeds: int | None = None, experiments=None, name: str = "
     s = sweep_settings(preset, name)
     n_seeds = s["seeds"] if seeds is None else _check_seeds(seeds, "seeds")
     exps = s["experiments"] if experiments is None else _check_names(experiments, "experiments", EXPERIMENTS)
-    specs = []
-    for exp in exps:
-        worlds = s["prediction_worlds"] if exp == "prediction" else [CATCHING_WORLD]
-        for world in worlds:
-            for model in s[f"{exp}_models"]:
-                specs.extend(RunSpec(exp, world, model, k) for k in range(n_seeds))
-    return specs
+    groups = [(exp, world, model) for exp in EXPERIMENTS
+              for world in (s["prediction_worlds"] if exp == "prediction" else [CATCHING_WORLD])
+              for model in s[f"{exp}_models"]]
+    unknown = [g for g in s["skip"] if tuple(g.split("/")) not in groups]
+    if unknown:
+        raise NfwmError(f"{name}: sweep.skip names {unknown[0]!r}, which is not a run group of the grid "
+                        f"(one of: {', '.join('/'.join(g) for g in groups)})")
+    skip = {tuple(g.split("/")) for g in s["skip"]}
+    return [RunSpec(exp, world, model, k) for exp in exps for (e, world, model) in groups
+            if e == exp and (e, world, model) not in skip for k in range(n_seeds)]

@@ -108,7 +108,8 @@ def reproduce(preset: str | Path, runs_dir: str | Path = "runs", seeds: int | No
     cmd = list(train_cmd) if train_cmd else [sys.executable, "-m", "nfwm", "train"]
     ctx = _Context(str(runs), _preset_arg(preset), overrides, cmd, device, threads, executor)
     finished = [s for s in specs if is_finished(s.run_dir(runs))]
-    todo = [s for s in specs if not is_finished(s.run_dir(runs))]
+    # The long catching runs first, so the short prediction runs fill the last workers' tail.
+    todo = sorted((s for s in specs if not is_finished(s.run_dir(runs))), key=lambda s: s.experiment != "catching")
     print(f"sweep of preset {preset}: {len(specs)} runs in {runs}, {len(finished)} finished, {len(todo)} to run"
           + (f" ({jobs or 1} at a time, {threads} thread(s) each)" if executor == "local" and todo else ""))
     ctx.log({"event": "sweep_start", "preset": str(preset), "executor": executor, "jobs": jobs,
