@@ -10,6 +10,7 @@ test_body_schema.py build on it.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 from pathlib import Path
@@ -130,11 +131,13 @@ def build_runs(root: Path, seeds=SEEDS, skip: tuple = (), conv_lstm: bool = Fals
                 atomic_savez(d / "rollouts.npz", **ball_rollouts(seed, model))
                 atomic_write_jsonl(d / "world_model" / "metrics.jsonl", loss_curve(model, seed, losses[model][i]))
                 per_step = [losses[model][i] * (1 + 0.1 * j) for j in range(T - N_OBS)]
+                extra = {"vae_reconstruction": {"mse": 1e-4 * (1 + i), "empty_frame_mse": 3e-3,
+                                                "ratio": 1e-4 * (1 + i) / 3e-3}} if model == "vae_lstm" else {}
                 atomic_write_json(d / "metrics.json", {
                     "experiment": "prediction", "world": world, "model": model, "seed": seed,
                     "blind_mse": losses[model][i], "mse_per_blind_step": per_step,
                     "references": {"empty_frame": 3e-3, "last_observed": 5e-3},
-                    "beats_references": losses[model][i] < 3e-3})
+                    "beats_references": losses[model][i] < 3e-3, **extra})
     for model, rates in CATCH.items():
         if not want(f"catching/arm/{model}"):
             continue
@@ -168,6 +171,31 @@ def full(tmp_path_factory):
     root = build_runs(tmp_path_factory.mktemp("runs"), conv_lstm=True)
     paths = report.write_report(root, figures=False, n_boot=200)
     return root, paths, json.loads(paths["results"].read_text())
+
+
+def test_the_vae_reconstruction_is_reported_per_world(full):
+    _, paths, doc = full
+    rec = doc["beyond_paper"]["ballistic"]["vae_reconstruction"]
+    assert list(rec) == ["vae_lstm"] and rec["vae_lstm"]["n"] == 3
+    assert rec["vae_lstm"]["median"] == pytest.approx(2e-4 / 3e-3) and rec["vae_lstm"]["mse"] == pytest.approx(2e-4)
+    assert "VAE reconstructions of the held-out frames" in paths["report"].read_text()
+
+
+def test_the_convlstm_is_judged_on_each_benefit_of_the_field(full):
+    """Ballistic: a lower loss than the VAE-LSTM's (2.5e-3 vs 5e-3) and no teleport (0.4 px steps vs a
+    10 px jump): shared. The synthetic runs have no ConvLSTM on the puck or the arm: not measured."""
+    _, paths, doc = full
+    by = {f["benefit"].split(":")[0] + (" teleport" if "teleport" in f["benefit"] else ""): f for f in doc["spatial"]}
+    assert by["Ballistic"]["status"] == by["Ballistic teleport"]["status"] == "shared"
+    assert by["Ballistic"]["field_has_it"] and by["Ballistic teleport"]["field_has_it"]
+    assert by["Puck"]["status"] == by["Catching"]["status"] == "not measured"
+    text = paths["report"].read_text()
+    assert "Do spatially structured models share the field's benefits?" in text
+    macros_text = paths["macros"].read_text().lower()
+    assert "conv_lstm" not in macros_text and "convlstm" not in macros_text
+    worse = copy.deepcopy(doc["beyond_paper"])
+    worse["ballistic"]["models"]["conv_lstm"]["median"] = 1.0  # a ConvLSTM worse than the VAE-LSTM
+    assert report.judge_spatial(worse)[0]["status"] == "not shared"
 
 
 def test_results_hold_the_expected_medians_and_tests(full):

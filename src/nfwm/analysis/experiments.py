@@ -161,6 +161,11 @@ def reference_medians(ms: dict[int, dict], prefix: str) -> dict[str, float]:
     return {k: stats.summary(list(per_seed(ms, f"{prefix}{k}").values()))["median"] for k in REFERENCES}
 
 
+def seed_median(by_seed: dict, key: str) -> float:
+    """The median over seeds of the dotted key of each run's metrics."""
+    return stats.summary(list(per_seed(by_seed, key).values()))["median"]
+
+
 def prediction(metrics_by: dict, n_boot: int, values: dict) -> tuple[dict, dict]:
     """Experiment 1's losses: ({world: paper results}, {world: models and comparisons beyond the paper})."""
     res, beyond = {}, {}
@@ -175,6 +180,11 @@ def prediction(metrics_by: dict, n_boot: int, values: dict) -> tuple[dict, dict]
             beyond[world]["models"][model] = {**describe(list(v.values()), n_boot),
                                               "references": reference_medians(ms, "references."),
                                               "beats_references": [sum(beats), len(beats)]}
+            ratio_by_seed = per_seed(ms, "vae_reconstruction.ratio")
+            if ratio_by_seed:  # a VAE: how sharp its reconstructions of the held-out frames are
+                beyond[world].setdefault("vae_reconstruction", {})[model] = {
+                    **stats.summary(list(ratio_by_seed.values())), "mse": seed_median(ms, "vae_reconstruction.mse"),
+                    "empty_frame_mse": seed_median(ms, "vae_reconstruction.empty_frame_mse")}
         nf, vae = (list(values[f"prediction/{world}/{m}"].values()) for m in ("neural_field", "vae_lstm"))
         res[world]["nf_vs_vae"] = stats.mann_whitney(nf, vae)
         for other in models_of(metrics_by, "prediction", world):

@@ -35,10 +35,12 @@ from . import body_schema
 from .macros import MOTOR_CHANNELS
 from .runs import LABELS, ROLLOUTS_FILE, lookup, npz_has, read_metrics, runs_of
 
-COLOURS = {"neural_field": "#2ca02c", "vae_lstm": "#ff7f0e", "conv_lstm": "#1f77b4", "physics": "0.35",
-           "physics_predictor": "0.6"}
+COLOURS = {"neural_field": "#2ca02c", "vae_lstm": "#ff7f0e", "vae_lstm_pixel": "#d62728", "conv_lstm": "#1f77b4",
+           "physics": "0.35", "physics_predictor": "0.6"}
 TRUTH = "0.55"
 PAPER_MODELS = ("neural_field", "vae_lstm")
+BEYOND_MODELS = ("vae_lstm_pixel", "conv_lstm")
+"""World models beyond the paper's two, drawn beside them where their runs exist."""
 SIGNED = LinearSegmentedColormap.from_list("nfwm_signed",
                                            [(0.0, 160 / 255, 80 / 255), (1, 1, 1), (1.0, 140 / 255, 0.0)])
 """Green for negative, white for zero, orange for positive (the paper's Fig. 6 and viz.signed)."""
@@ -138,8 +140,9 @@ class _quiet:
 
 def fig_trajectories(runs_dir, out_dir, notes: list | None = None, n_columns: int = 4) -> list[Path]:
     """Fig. 2: each column overlays one ballistic test sequence's true arc and each model's blind
-    centroid path (one seed: the lowest that both models have)."""
-    by = runs_of(runs_dir, "prediction", "ballistic", PAPER_MODELS, need=ROLLOUTS_FILE)
+    centroid path (the paper's two models and those beyond it that have runs; one seed: the lowest
+    that every model drawn has)."""
+    by = runs_of(runs_dir, "prediction", "ballistic", PAPER_MODELS + BEYOND_MODELS, need=ROLLOUTS_FILE)
     seed, data = common_seed_rollouts(by, ("pred_centroids", "positions", "frames", "n_observed"), notes,
                                       "fig2_trajectories", "no finished ballistic prediction run with rollouts.npz")
     first = next(iter(data.values()))
@@ -174,7 +177,7 @@ def fig_trajectories(runs_dir, out_dir, notes: list | None = None, n_columns: in
 def fig_arm_prediction(runs_dir, out_dir, notes: list | None = None, n_blind_columns: int = 4) -> list[Path]:
     """Fig. 3: one held-out babbling sequence of the arm, true frames and each model's predictions
     at a few times; the dashed line separates the observed from the blind phase."""
-    by = runs_of(runs_dir, "catching", "arm", PAPER_MODELS + ("conv_lstm",), need=ROLLOUTS_FILE)
+    by = runs_of(runs_dir, "catching", "arm", PAPER_MODELS + BEYOND_MODELS, need=ROLLOUTS_FILE)
     by = {m: {s: d for s, d in dirs.items() if npz_has(d / ROLLOUTS_FILE, "preds")} for m, dirs in by.items()}
     by = {m: dirs for m, dirs in by.items() if dirs}
     seed, rows = common_seed_rollouts(by, ("frames", "preds", "n_observed"), notes, "fig3_arm_prediction",
@@ -215,7 +218,7 @@ def fig_arm_prediction(runs_dir, out_dir, notes: list | None = None, n_blind_col
 def fig_policy_learning(runs_dir, out_dir, notes: list | None = None) -> list[Path]:
     """Fig. 4: per model, the catch-predictor value of policy training (lines, right axis) and the
     real catch rate at each evaluation (points, left axis), medians over seeds with IQR."""
-    models = PAPER_MODELS + ("conv_lstm", "physics")
+    models = PAPER_MODELS + BEYOND_MODELS + ("physics",)
     by = runs_of(runs_dir, "catching", "arm", models)
     curves = {}
     for m, dirs in by.items():
@@ -365,7 +368,7 @@ def horizon_curves(experiment: str, world: str, dirs: dict[int, Path]) -> list[n
 def fig_horizon_error(runs_dir, out_dir, notes: list | None = None) -> list[Path]:
     """MSE per blind step over the horizon, median and IQR over seeds per model, one panel per world,
     with the trivial references per step (computed on a run's stored sequences)."""
-    models = PAPER_MODELS + ("conv_lstm",)
+    models = PAPER_MODELS + BEYOND_MODELS
     panels = []
     for exp, world in (("prediction", "ballistic"), ("prediction", "puck"), ("catching", "arm")):
         by = runs_of(runs_dir, exp, world, models)

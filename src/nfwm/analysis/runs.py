@@ -24,7 +24,8 @@ import numpy as np
 from ..io import NfwmError
 from ..runs import METRICS_FILE, run_dir_for, run_key
 
-LABELS = {"neural_field": "neural field", "vae_lstm": "VAE-LSTM", "conv_lstm": "ConvLSTM",
+LABELS = {"neural_field": "neural field", "vae_lstm": "VAE-LSTM", "vae_lstm_pixel": "VAE-LSTM (pixel loss)",
+          "conv_lstm": "ConvLSTM",
           "physics": "physics baseline", "physics_predictor": "physics, predictor-scored"}
 """How each model is named in tables, figures and notes."""
 ROLLOUTS_FILE = "rollouts.npz"

@@ -96,6 +96,20 @@ def findings(found: list[dict]) -> list[str]:
     return L + [""]
 
 
+def spatial(found: list[dict]) -> list[str]:
+    """The paper's closing prediction, tested with the ConvLSTM: one row per benefit of the field."""
+    if not found or all(f["status"] == "not measured" for f in found):
+        return []
+    L = ["## Do spatially structured models share the field's benefits? (the ConvLSTM)", "",
+         "The paper predicts that models with the field's spatial structure share its benefits over the VAE-LSTM. "
+         "Each benefit is judged by the ConvLSTM against the VAE-LSTM, as the field's is; never in the paper's "
+         "macros.", "", "| benefit | neural field / ConvLSTM / VAE-LSTM | the field has it | the ConvLSTM |",
+         "|---|---|---|---|"]
+    for f in found:
+        L.append(f"| {f['benefit']} | {f['ours']} | {'yes' if f['field_has_it'] else 'no'} | **{f['status']}** |")
+    return L + [""]
+
+
 def missing(gaps: dict, figures: dict) -> list[str]:
     """The runs not finished, the notes on the runs found, the macros left as gaps, the figure notes."""
     L = ["## Missing", ""]
@@ -147,6 +161,14 @@ def prediction(beyond: dict) -> list[str]:
                      f"{g(d['iqm'])} | {g(d['mean'])} | {g(d['references']['empty_frame'])} | "
                      f"{g(d['references']['last_observed'])} | {b} of {n} runs |")
         L += comparison_table(beyond[world]["comparisons"], g, "lower loss is better") + [""]
+        if beyond[world].get("vae_reconstruction"):
+            L += ["VAE reconstructions of the held-out frames (ratio = reconstruction MSE / empty-frame MSE; "
+                  "sharp at most 0.1):", "", "| model | n | ratio median | ratio IQR | reconstruction MSE | "
+                  "empty-frame MSE |", "|---|---|---|---|---|---|"]
+            for model, r in beyond[world]["vae_reconstruction"].items():
+                L.append(f"| {label(model)} | {r['n']} | {g(r['median'])} | {g(r['iqr_low'])}-{g(r['iqr_high'])} | "
+                         f"{g(r['mse'])} | {g(r['empty_frame_mse'])} |")
+            L.append("")
     L += ["### Failure modes: centroid displacement per blind step (pooled over seeds and sequences)", "",
           "| world | model | mean | median | p95 | max | teleport rate (steps) | teleport rate (sequences) | "
           "sequences | steps excluded (empty frames) |", "|---|---|---|---|---|---|---|---|---|---|"]
@@ -215,7 +237,8 @@ BEYOND_INTRO = ("Interquartile mean (IQM), bootstrap 95% CI of the median, and f
 def render_markdown(a: dict, runs_dir: Path, figures: dict) -> str:
     """report.md from analyse()'s dict and the figures written / skipped."""
     beyond = a["beyond_paper"]
-    L = head(a, runs_dir) + findings(a["findings"]) + missing(a["missing"], figures) + paper_numbers(a["results"])
+    L = head(a, runs_dir) + findings(a["findings"]) + spatial(a.get("spatial", [])) + missing(a["missing"], figures)
+    L += paper_numbers(a["results"])
     L += ["## Beyond the paper", "", BEYOND_INTRO, ""]
     L += prediction(beyond) + catching(beyond) + body_schema(beyond) + per_seed_values(a["per_seed"])
     L += ["## Figures", ""]
