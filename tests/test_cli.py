@@ -69,6 +69,50 @@ def test_train_prediction_tiny(tmp_path):
     assert code == 0 and (run / "metrics.json").stat().st_mtime_ns == mtime
 
 
+@pytest.mark.parametrize("model", ["vae_lstm", "vae_lstm_pixel", "conv_lstm"])
+def test_train_prediction_tiny_baselines(tmp_path, model):
+    """The paper's VAE-LSTM (latent LSTM stage), its pixel-loss variant and the ConvLSTM, tiny, through the CLI."""
+    runs = tmp_path / "runs"
+    code, out, err = nfwm("train", "--experiment", "prediction", "--world", "ballistic", "--model", model,
+                          "--seed", "0", "--runs", str(runs), *TINY_PREDICTION)
+    assert code == 0, err
+    run = runs / "prediction" / "ballistic" / model / "seed0"
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["model"] == model and len(metrics["mse_per_blind_step"]) == 7
+    assert f'name = "{model}"' in (run / "config.toml").read_text()
+    if model.startswith("vae_lstm"):
+        assert set(metrics["train"]["stages"]) == {"vae", "lstm"}
+        logged = {k for line in (run / "world_model" / "metrics.jsonl").read_text().splitlines()
+                  for k in json.loads(line) if json.loads(line)["stage"] == "lstm"}
+        assert ("latent_mse" in logged) == (model == "vae_lstm") and ("blind_mse" in logged) == (model != "vae_lstm")
+        rec = metrics["vae_reconstruction"]
+        assert rec["ratio"] == pytest.approx(rec["mse"] / rec["empty_frame_mse"]) and rec["empty_frame_mse"] > 0
+    else:
+        assert "vae_reconstruction" not in metrics
+
+
+@pytest.mark.parametrize("model", ["conv_lstm", "vae_lstm"])
+def test_train_catching_tiny_baselines(tmp_path, model):
+    """A whole catching run (world model, catch predictor, policy, deployment) of each baseline, tiny."""
+    import tomli_w
+
+    from catching_tiny import tiny_preset
+
+    preset = tiny_preset()
+    preset["catching"]["conv_lstm"] = {"model": {"kwargs": {"hidden_channels": 4}}}
+    preset["catching"]["vae_lstm"] = {"model": {"kwargs": {"hidden_dim": 16}}}
+    path = tmp_path / "tiny.toml"
+    path.write_text(tomli_w.dumps(preset))
+    runs = tmp_path / "runs"
+    code, out, err = nfwm("train", "--experiment", "catching", "--model", model, "--preset", str(path),
+                          "--runs", str(runs), "--no-progress")
+    assert code == 0, err
+    metrics = json.loads((runs / "catching" / "arm" / model / "seed0" / "metrics.json").read_text())
+    assert metrics["model"] == model and 0.0 <= metrics["catch_rate"] <= 1.0 and metrics["n_episodes"] == 6
+    assert metrics["world_model"]["test_blind_mse"] > 0 and metrics["catch_predictor"]["reads"] == \
+        "world-model reconstructions"
+
+
 @pytest.mark.parametrize("args, needle", [
     (["--set", "train.lrr=1"], "train.lrr"),
     (["--set", "train.lr=fast"], "train.lr"),
