@@ -130,6 +130,22 @@ def test_puck_speed_decays_by_friction_law_between_bounces():
         s = nxt
 
 
+def test_resting_puck_slides_to_rest():
+    from nfwm.worlds.puck import RESTING_PUCK
+
+    world = make_world("puck", **RESTING_PUCK)
+    state = world.initial_state(64, torch.Generator().manual_seed(0))
+    start = state[:, 2:].norm(dim=1)
+    for _ in range(16):
+        state = world.step(state, None)
+    assert (state[:, 2:].norm(dim=1) < 0.01 * start).all()
+    default = make_world("puck")
+    state = default.initial_state(64, torch.Generator().manual_seed(0))
+    for _ in range(16):
+        state = default.step(state, None)
+    assert (state[:, 2:].norm(dim=1) > 0.5 * start).all()  # the default keeps sliding
+
+
 def test_puck_wall_bounce_keeps_speed_and_mirrors_velocity():
     world = make_world("puck", friction_per_step=0.0)
     right = world.params.width - 1 - world.params.wall_px

@@ -24,6 +24,12 @@ Start state
 
 Episode end
     Never terminates; sequences are cut at the requested length.
+
+Variants
+    The default puck keeps sliding (its speed halves in about 35 steps). `RESTING_PUCK`, a
+    friction of 0.3 per step, slides to rest within about 15 steps: the reading of the paper's
+    puck losses (17x and 43x under its ballistic ones) that docs/worlds.md weighs against the
+    default. Select it with `--set data.world.friction_per_step=0.3`.
 """
 
 from __future__ import annotations
@@ -71,6 +77,10 @@ class PuckParams:
         check(self.max_speed_px_per_step * self.dt_steps < span, "max_speed_px_per_step",
               self.max_speed_px_per_step, f"< the box size per step ({span} px)")
         check(self.mask_threshold < 1, "mask_threshold", self.mask_threshold, "in (0, 1)")
+
+
+RESTING_PUCK = {"friction_per_step": 0.3}
+"""The puck that slides to rest: its speed falls under 1% of the start's within 16 steps."""
 
 
 def _reflect(p: Tensor, v: Tensor, lo: float, hi: float) -> tuple[Tensor, Tensor]:
