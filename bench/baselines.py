@@ -61,28 +61,31 @@ from nfwm.training import autocast, fit, resolve_device, resolve_precision
 WORLD = "ballistic"
 
 
-
-
-
-
 def run_config(model_name: str, args):
     """The RunConfig of `nfwm train --experiment prediction --world ballistic --model M --preset P`, plus
     our overrides."""
-    overrides = [f"train.threads={args.threads}", f"train.device={args.device}", f"train.eval_every={args.eval_every}",
-                 "train.checkpoint_every=0"] + ([f"train.precision={args.precision}"] if args.precision else [])
+    overrides = [
+        f"train.threads={args.threads}",
+        f"train.device={args.device}",
+        f"train.eval_every={args.eval_every}",
+        "train.checkpoint_every=0",
+    ] + ([f"train.precision={args.precision}"] if args.precision else [])
     if args.n_train:
         overrides.append(f"data.n_train={args.n_train}")
     if args.steps:
         base = resolve(args.preset, "prediction", WORLD, model_name, args.seed).train
         scale = args.steps / base.steps
-        overrides += [f"train.steps={args.steps}",
-                      f"train.warmup_steps={min(args.steps, round(base.warmup_steps * scale))}",
-                      f"train.horizon_ramp_steps={round(base.horizon_ramp_steps * scale)}"]
+        overrides += [
+            f"train.steps={args.steps}",
+            f"train.warmup_steps={min(args.steps, round(base.warmup_steps * scale))}",
+            f"train.horizon_ramp_steps={round(base.horizon_ramp_steps * scale)}",
+        ]
     return resolve(args.preset, "prediction", WORLD, model_name, args.seed, overrides)
 
 
-def seconds_per_step(model_name: str, cfg, frames: torch.Tensor, repeat: int, device: torch.device,
-                     precision: str) -> dict:
+def seconds_per_step(
+    model_name: str, cfg, frames: torch.Tensor, repeat: int, device: torch.device, precision: str
+) -> dict:
     """Best time of one full-horizon optimiser step of each stage, batch cfg.train.batch_size, in
     `precision` (what `fit` takes for cfg: train.precision resolved on this device)."""
     torch.manual_seed(cfg.seed)
@@ -119,8 +122,9 @@ def time_to_target(model_name: str, cfg, train, probe, target: float, run_dir: P
     """Train through `fit`; the training time (evaluation excluded) and MSE at every evaluation."""
     n_obs = cfg.data.n_observed
     torch.manual_seed(cfg.seed)  # the model's initialisation, as the experiment does
-    model = build_model(model_name, frame_shape=tuple(train.frames.shape[2:]), motor_dim=0,
-                        **cfg.model.kwargs).to(device)
+    model = build_model(model_name, frame_shape=tuple(train.frames.shape[2:]), motor_dim=0, **cfg.model.kwargs).to(
+        device
+    )
     stages = model.stages()
     clock = {"start": None, "eval_s": 0.0}
     counts = {s: 0 for s in stages}
@@ -128,7 +132,7 @@ def time_to_target(model_name: str, cfg, train, probe, target: float, run_dir: P
 
     def blind_mse(m) -> float:
         p = predict(m, probe.frames, probe.motors, n_obs, device)
-        return float(((p[:, n_obs - 1:] - probe.frames[:, n_obs:]) ** 2).mean())
+        return float(((p[:, n_obs - 1 :] - probe.frames[:, n_obs:]) ** 2).mean())
 
     def eval_fn(m) -> dict:
         t0 = time.perf_counter()
@@ -149,15 +153,24 @@ def time_to_target(model_name: str, cfg, train, probe, target: float, run_dir: P
     total = time.perf_counter() - clock["start"] - clock["eval_s"]
     hit = next((r for r in trace if r["blind_mse"] < target), None)
     best = min(trace, key=lambda r: r["blind_mse"])
-    out = {"steps_per_stage": cfg.train.steps, "stages": stages, "n_params": count_parameters(model),
-           "train_s": round(total, 2), "eval_s": round(clock["eval_s"], 2),
-           "final_blind_mse": trace[-1]["blind_mse"], "best_blind_mse": best["blind_mse"],
-           "best_at": {k: best[k] for k in ("stage", "step", "train_s")}}
+    out = {
+        "steps_per_stage": cfg.train.steps,
+        "stages": stages,
+        "n_params": count_parameters(model),
+        "train_s": round(total, 2),
+        "eval_s": round(clock["eval_s"], 2),
+        "final_blind_mse": trace[-1]["blind_mse"],
+        "best_blind_mse": best["blind_mse"],
+        "best_at": {k: best[k] for k in ("stage", "step", "train_s")},
+    }
     if hit is None:
         out.update(reached=False, seconds_to_target="not reached")
     else:
-        out.update(reached=True, seconds_to_target=hit["train_s"],
-                   reached_at={k: hit[k] for k in ("stage", "step", "blind_mse")})
+        out.update(
+            reached=True,
+            seconds_to_target=hit["train_s"],
+            reached_at={k: hit[k] for k in ("stage", "step", "blind_mse")},
+        )
     out["trace"] = [{**r, "blind_mse": round(r["blind_mse"], 6)} for r in trace]
     return out
 
@@ -185,21 +198,30 @@ def ratios(results: dict, reference: str = "neural_field") -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--models", nargs="+", choices=sorted(MODELS),
-                        default=["neural_field", "vae_lstm", "conv_lstm"])
+    parser.add_argument(
+        "--models", nargs="+", choices=sorted(MODELS), default=["neural_field", "vae_lstm", "conv_lstm"]
+    )
     parser.add_argument("--preset", default="quick")
     parser.add_argument("--steps", type=int, default=0, help="steps per stage (0: the preset's)")
     parser.add_argument("--n-train", type=int, default=0, help="training sequences (0: the preset's)")
     parser.add_argument("--n-test", type=int, default=64, help="held-out sequences of the evaluation")
     parser.add_argument("--eval-every", type=int, default=25)
-    parser.add_argument("--target", type=float, default=0.0,
-                        help="blind MSE to reach (0: 0.95 x the empty-frame MSE of the held-out sequences)")
+    parser.add_argument(
+        "--target",
+        type=float,
+        default=0.0,
+        help="blind MSE to reach (0: 0.95 x the empty-frame MSE of the held-out sequences)",
+    )
     parser.add_argument("--repeat", type=int, default=3, help="timed steps per stage for seconds per step")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--precision", choices=("auto", "float32", "bfloat16"), default=None,
-                        help="train.precision for every model (default: the preset's)")
+    parser.add_argument(
+        "--precision",
+        choices=("auto", "float32", "bfloat16"),
+        default=None,
+        help="train.precision for every model (default: the preset's)",
+    )
     parser.add_argument("--no-train", action="store_true", help="only seconds per step, no time-to-target run")
     parser.add_argument("--runs", default=None, help="keep the run directories here (default: a temporary directory)")
     args = parser.parse_args()
@@ -221,24 +243,51 @@ def main() -> None:
             _, train = dataset(WORLD, cfg.data.n_train, cfg.data.seq_len, cfg.seed, cfg.data.world)
             precision = resolve_precision(cfg.train.precision, device)
             sps = seconds_per_step(name, cfg, train.frames, args.repeat, device, precision)
-            row = {"seconds_per_step": sps, "total_seconds_per_step": round(sum(sps.values()), 4),
-                   "precision": precision,
-                   "batch": cfg.train.batch_size, "seq_len": cfg.data.seq_len, "blind_steps": cfg.blind_steps}
+            row = {
+                "seconds_per_step": sps,
+                "total_seconds_per_step": round(sum(sps.values()), 4),
+                "precision": precision,
+                "batch": cfg.train.batch_size,
+                "seq_len": cfg.data.seq_len,
+                "blind_steps": cfg.blind_steps,
+            }
             if not args.no_train:
-                row["time_to_target"] = time_to_target(name, cfg, train, probe, target,
-                                                       root / f"{name}-seed{cfg.seed}", device)
+                row["time_to_target"] = time_to_target(
+                    name, cfg, train, probe, target, root / f"{name}-seed{cfg.seed}", device
+                )
             results[name] = row
-            print(f"# {name}: {json.dumps({k: v for k, v in row.items() if k != 'time_to_target'})}", file=sys.stderr,
-                  flush=True)
+            print(
+                f"# {name}: {json.dumps({k: v for k, v in row.items() if k != 'time_to_target'})}",
+                file=sys.stderr,
+                flush=True,
+            )
 
-    print(json.dumps({"benchmark": "baselines", "torch": torch.__version__, "threads": torch.get_num_threads(),
-                      "cpu": cpu_model(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
-                      "device": str(device),
-                      "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
-                      "world": WORLD, "preset": args.preset, "n_train": base.data.n_train, "n_test": len(probe.frames),
-                      "n_observed": n_obs, "eval_every": args.eval_every, "references": refs, "target": target,
-                      "target_rule": "--target" if args.target else "0.95 x empty_frame",
-                      "results": results, "ratios": ratios(results)}, indent=2))
+    print(
+        json.dumps(
+            {
+                "benchmark": "baselines",
+                "torch": torch.__version__,
+                "threads": torch.get_num_threads(),
+                "cpu": cpu_model(),
+                "cpu_count": os.cpu_count(),
+                "machine": platform.machine(),
+                "device": str(device),
+                "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+                "world": WORLD,
+                "preset": args.preset,
+                "n_train": base.data.n_train,
+                "n_test": len(probe.frames),
+                "n_observed": n_obs,
+                "eval_every": args.eval_every,
+                "references": refs,
+                "target": target,
+                "target_rule": "--target" if args.target else "0.95 x empty_frame",
+                "results": results,
+                "ratios": ratios(results),
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -64,10 +64,14 @@ print(json.dumps({"seconds_per_step": min(times), "built_kib": built_kib, "preci
 
 def measure(cfg: dict) -> dict:
     out, wall = run_child(CHILD, cfg)
-    return {**cfg, "peak_rss_mib": round(out["peak_kib"] / 1024, 1),
-            "rss_before_training_mib": round(out["built_kib"] / 1024, 1),
-            "seconds_per_step": round(out["seconds_per_step"], 3), "wall_s": round(wall, 1),
-            "precision": out["precision"]}
+    return {
+        **cfg,
+        "peak_rss_mib": round(out["peak_kib"] / 1024, 1),
+        "rss_before_training_mib": round(out["built_kib"] / 1024, 1),
+        "seconds_per_step": round(out["seconds_per_step"], 3),
+        "wall_s": round(wall, 1),
+        "precision": out["precision"],
+    }
 
 
 def main() -> None:
@@ -82,19 +86,46 @@ def main() -> None:
     parser.add_argument("--segment", type=int, default=0, help="time steps per checkpointed segment (0 = off)")
     parser.add_argument("--iters", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--precision", choices=("auto", "float32", "bfloat16"), default="auto",
-                        help="train.precision of the policy's step (default: auto, as both presets)")
+    parser.add_argument(
+        "--precision",
+        choices=("auto", "float32", "bfloat16"),
+        default="auto",
+        help="train.precision of the policy's step (default: auto, as both presets)",
+    )
     args = parser.parse_args()
     results = []
     for name in args.models:
-        results.append(measure({"model": name, "height": args.height, "width": args.width, "dt_s": args.dt_s,
-                                "substeps": args.substeps, "steps": args.steps, "batch": args.batch,
-                                "segment": args.segment, "iters": args.iters, "threads": args.threads,
-                                "precision": args.precision}))
+        results.append(
+            measure(
+                {
+                    "model": name,
+                    "height": args.height,
+                    "width": args.width,
+                    "dt_s": args.dt_s,
+                    "substeps": args.substeps,
+                    "steps": args.steps,
+                    "batch": args.batch,
+                    "segment": args.segment,
+                    "iters": args.iters,
+                    "threads": args.threads,
+                    "precision": args.precision,
+                }
+            )
+        )
     peak = max(r["peak_rss_mib"] for r in results)
-    print(json.dumps({"benchmark": "catching_memory", "torch": __import__("torch").__version__,
-                      "machine": platform.machine(), "results": results,
-                      "max_peak_rss_mib": peak, "fits_8gib": peak < 8 * 1024}, indent=2))
+    print(
+        json.dumps(
+            {
+                "benchmark": "catching_memory",
+                "torch": __import__("torch").__version__,
+                "machine": platform.machine(),
+                "results": results,
+                "max_peak_rss_mib": peak,
+                "fits_8gib": peak < 8 * 1024,
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

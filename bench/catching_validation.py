@@ -42,8 +42,12 @@ N_OBS = 3
 
 def load_world_model(path: str, world):
     payload = checkpoint.read(path)
-    model = build_model(payload["model_name"], frame_shape=world.frame_shape, motor_dim=world.action_dim,
-                        **{k: v for k, v in payload["model_hparams"].items() if k not in ("frame_shape", "motor_dim")})
+    model = build_model(
+        payload["model_name"],
+        frame_shape=world.frame_shape,
+        motor_dim=world.action_dim,
+        **{k: v for k, v in payload["model_hparams"].items() if k not in ("frame_shape", "motor_dim")},
+    )
     model.load_state_dict(payload["model_state"])
     return model.eval().requires_grad_(False)
 
@@ -64,8 +68,9 @@ def train_catch_predictor(world, views, targets, steps: int, lr: float, seed: in
     return cp.eval().requires_grad_(False)
 
 
-def train_policy(world, trainer: PolicyTrainer, policy: Policy, steps: int, batch: int, lr: float, every: int,
-                 val_starts, emit):
+def train_policy(
+    world, trainer: PolicyTrainer, policy: Policy, steps: int, batch: int, lr: float, every: int, val_starts, emit
+):
     hold = C.hold_command(world.params)
     starts = C.episode_starts(world, 256, 5, N_OBS)
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
@@ -82,8 +87,14 @@ def train_policy(world, trainer: PolicyTrainer, policy: Policy, steps: int, batc
         opt.step()
         if (s + 1) % every == 0:
             rate = C.catch_rate(C.deploy(world, PolicyController(policy, hold, N_OBS), val_starts))
-            emit({"step": s + 1, "seconds": round(time.perf_counter() - t0, 1), "val_catch_rate": rate,
-                  "imagined_value": round(logs["catch_value"], 4)})
+            emit(
+                {
+                    "step": s + 1,
+                    "seconds": round(time.perf_counter() - t0, 1),
+                    "val_catch_rate": rate,
+                    "imagined_value": round(logs["catch_value"], 4),
+                }
+            )
 
 
 def main() -> None:
@@ -131,13 +142,24 @@ def main() -> None:
     if args.what == "physics":
         torch.manual_seed(args.policy_seed)
         policy = Policy(world.frame_shape)
-        trainer = PolicyTrainer(policy, PhysicsSimulator(world), hold, world.params.episode_steps, scorer="soft_catch",
-                                soft_catch_fn=world.soft_catch_score)
+        trainer = PolicyTrainer(
+            policy,
+            PhysicsSimulator(world),
+            hold,
+            world.params.episode_steps,
+            scorer="soft_catch",
+            soft_catch_fn=world.soft_catch_score,
+        )
     else:
         wm = load_world_model(f"{args.run}/world_model/checkpoint.pt", world)
         episodes = C.exploratory_episodes(world, args.episodes, 11, N_OBS, cs)
-        cp = train_catch_predictor(world, C.views_of(wm, episodes, N_OBS, "cpu"),
-                                   C.catch_targets(world, episodes, args.target), args.cp_steps, 2e-3)
+        cp = train_catch_predictor(
+            world,
+            C.views_of(wm, episodes, N_OBS, "cpu"),
+            C.catch_targets(world, episodes, args.target),
+            args.cp_steps,
+            2e-3,
+        )
         torch.manual_seed(args.policy_seed)
         policy = Policy(world.frame_shape)
         trainer = PolicyTrainer(policy, WorldModelSimulator(wm), hold, world.params.episode_steps, catch_predictor=cp)

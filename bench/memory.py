@@ -93,8 +93,6 @@ WORLDS = {"prediction": "ballistic", "catching": "arm"}
 STAGES = {"vae_lstm": ["vae", "lstm"]}
 
 
-
-
 def make_batch(experiment: str, preset: str, batch: int, seq_len: int, folder: str) -> dict:
     """One batch of real frames of the experiment's world, saved for the children to load."""
     import torch
@@ -110,22 +108,39 @@ def make_batch(experiment: str, preset: str, batch: int, seq_len: int, folder: s
     path = os.path.join(folder, f"{experiment}.pt")
     torch.save({"frames": r.frames.contiguous(), "motors": None if r.motors is None else r.motors.contiguous()}, path)
     _, H, W = world.frame_shape
-    return {"batch_file": path, "frame": [H, W], "batch": B, "seq_len": T, "n_observed": cfg.data.n_observed,
-            "train_frames_mib": round(cfg.data.n_train * cfg.data.seq_len * H * W * 4 / 2**20, 1)}
+    return {
+        "batch_file": path,
+        "frame": [H, W],
+        "batch": B,
+        "seq_len": T,
+        "n_observed": cfg.data.n_observed,
+        "train_frames_mib": round(cfg.data.n_train * cfg.data.seq_len * H * W * 4 / 2**20, 1),
+    }
 
 
 def measure(cfg: dict, batch: dict) -> dict:
     cfg = {**cfg, "batch_file": batch["batch_file"]}
     out, wall = run_child(CHILD, cfg)
     mib = {k[: -len("_kib")] + "_mib": round(out[k] / 1024, 1) for k in ("imports_kib", "built_kib", "peak_kib")}
-    return {"experiment": cfg["experiment"], "world": cfg["world"], "model": cfg["model"], "stage": cfg["stage"],
-            "frame": batch["frame"], "batch": batch["batch"], "seq_len": batch["seq_len"],
-            "n_observed": batch["n_observed"], "n_params": out["n_params"], **mib,
-            "model_and_batch_mib": round(mib["built_mib"] - mib["imports_mib"], 1),
-            "training_mib": round(mib["peak_mib"] - mib["built_mib"], 1),
-            "train_frames_mib": batch["train_frames_mib"],
-            "seconds_per_step": round(out["seconds_per_step"], 3), "steps": cfg["steps"], "wall_s": round(wall, 1),
-            "precision": out["precision"]}
+    return {
+        "experiment": cfg["experiment"],
+        "world": cfg["world"],
+        "model": cfg["model"],
+        "stage": cfg["stage"],
+        "frame": batch["frame"],
+        "batch": batch["batch"],
+        "seq_len": batch["seq_len"],
+        "n_observed": batch["n_observed"],
+        "n_params": out["n_params"],
+        **mib,
+        "model_and_batch_mib": round(mib["built_mib"] - mib["imports_mib"], 1),
+        "training_mib": round(mib["peak_mib"] - mib["built_mib"], 1),
+        "train_frames_mib": batch["train_frames_mib"],
+        "seconds_per_step": round(out["seconds_per_step"], 3),
+        "steps": cfg["steps"],
+        "wall_s": round(wall, 1),
+        "precision": out["precision"],
+    }
 
 
 def main() -> None:
@@ -137,8 +152,12 @@ def main() -> None:
     parser.add_argument("--seq-len", type=int, default=0, help="frames per sequence (0: the preset's)")
     parser.add_argument("--steps", type=int, default=3, help="optimiser steps per measurement")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--precision", choices=("auto", "float32", "bfloat16"), default=None,
-                        help="train.precision (default: the preset's)")
+    parser.add_argument(
+        "--precision",
+        choices=("auto", "float32", "bfloat16"),
+        default=None,
+        help="train.precision (default: the preset's)",
+    )
     args = parser.parse_args()
     results = []
     with tempfile.TemporaryDirectory(prefix="nfwm-memory-") as folder:
@@ -146,13 +165,39 @@ def main() -> None:
             batch = make_batch(experiment, args.preset, args.batch, args.seq_len, folder)
             for name in args.models:
                 for stage in STAGES.get(name, ["field"]):
-                    results.append(measure({"experiment": experiment, "world": WORLDS[experiment], "model": name,
-                                            "stage": stage, "preset": args.preset, "steps": max(1, args.steps),
-                                            "threads": args.threads, "precision": args.precision}, batch))
+                    results.append(
+                        measure(
+                            {
+                                "experiment": experiment,
+                                "world": WORLDS[experiment],
+                                "model": name,
+                                "stage": stage,
+                                "preset": args.preset,
+                                "steps": max(1, args.steps),
+                                "threads": args.threads,
+                                "precision": args.precision,
+                            },
+                            batch,
+                        )
+                    )
     peak = max(r["peak_mib"] for r in results)
-    print(json.dumps({"benchmark": "memory", "torch": __import__("torch").__version__, "threads": args.threads,
-                      "cpu": cpu_model(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
-                      "device": "cpu", "preset": args.preset, "results": results, "max_peak_mib": peak}, indent=2))
+    print(
+        json.dumps(
+            {
+                "benchmark": "memory",
+                "torch": __import__("torch").__version__,
+                "threads": args.threads,
+                "cpu": cpu_model(),
+                "cpu_count": os.cpu_count(),
+                "machine": platform.machine(),
+                "device": "cpu",
+                "preset": args.preset,
+                "results": results,
+                "max_peak_mib": peak,
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -53,8 +53,17 @@ from nfwm.models.policy import PhysicsSimulator, Policy, PolicyTrainer, WorldMod
 from nfwm.training import autocast, cpu_has_amx, resolve_device
 from nfwm.worlds import make_world
 
-JOBS = ["prediction/neural_field", "prediction/vae_lstm", "prediction/conv_lstm", "catching/neural_field",
-        "catching/vae_lstm", "catch_predictor", "policy/physics", "policy/neural_field", "policy/vae_lstm"]
+JOBS = [
+    "prediction/neural_field",
+    "prediction/vae_lstm",
+    "prediction/conv_lstm",
+    "catching/neural_field",
+    "catching/vae_lstm",
+    "catch_predictor",
+    "policy/physics",
+    "policy/neural_field",
+    "policy/vae_lstm",
+]
 
 
 def _world_model_job(experiment: str, world_name: str, model_name: str, device):
@@ -62,8 +71,9 @@ def _world_model_job(experiment: str, world_name: str, model_name: str, device):
     cfg = resolve("quick", experiment, world_name, model_name)
     world = make_world(world_name, **cfg.data.world)
     torch.manual_seed(0)
-    model = build_model(model_name, frame_shape=world.frame_shape, motor_dim=world.action_dim,
-                        **cfg.model.kwargs).to(device)
+    model = build_model(model_name, frame_shape=world.frame_shape, motor_dim=world.action_dim, **cfg.model.kwargs).to(
+        device
+    )
     B, T = cfg.train.batch_size, cfg.data.seq_len
     _, data = datasets.dataset(world_name, B, T, 0, cfg.data.world)
     frames = data.frames.to(device)  # (B, T, 1, H, W)
@@ -80,8 +90,9 @@ def _catch_predictor_job(device):
     cfg, s, world = _catching_parts(device)
     cs = s.catch_predictor
     torch.manual_seed(0)
-    model = CatchPredictor(world.frame_shape, channels=list(cs.channels), feature_dim=cs.feature_dim,
-                           hidden_dim=cs.hidden_dim).to(device)
+    model = CatchPredictor(
+        world.frame_shape, channels=list(cs.channels), feature_dim=cs.feature_dim, hidden_dim=cs.hidden_dim
+    ).to(device)
     rollout = catching.exploratory_episodes(world, cs.batch_size, 0, cfg.data.n_observed, cs)
     labels = catching.catch_targets(world, rollout, cs.target)[..., None]  # (B, T, 1)
     return model, (rollout.frames.to(device), labels.to(device), cfg.data.n_observed), cfg.train.grad_clip
@@ -96,18 +107,29 @@ def _policy_job(simulator_name: str, device):
         simulator = PhysicsSimulator(world)
     else:
         wm_cfg = resolve("quick", "catching", "arm", simulator_name)
-        wm = build_model(simulator_name, frame_shape=world.frame_shape, motor_dim=world.action_dim,
-                         **wm_cfg.model.kwargs).to(device)
+        wm = build_model(
+            simulator_name, frame_shape=world.frame_shape, motor_dim=world.action_dim, **wm_cfg.model.kwargs
+        ).to(device)
         simulator, scorer = WorldModelSimulator(wm), "catch_predictor"
     if scorer == "catch_predictor":
-        predictor = CatchPredictor(world.frame_shape, channels=list(cs.channels), feature_dim=cs.feature_dim,
-                                   hidden_dim=cs.hidden_dim).to(device)
-    policy = Policy(world.frame_shape, channels=list(ps.channels), feature_dim=ps.feature_dim,
-                    hidden_dim=ps.hidden_dim).to(device)
-    trainer = PolicyTrainer(policy, simulator, catching.hold_command(world.params), world.params.episode_steps,
-                            catch_predictor=predictor, scorer=scorer, soft_catch_fn=world.soft_catch_score,
-                            segment_steps=ps.segment_steps, action_reg=ps.action_reg,
-                            objective=ps.objective).to(device)
+        predictor = CatchPredictor(
+            world.frame_shape, channels=list(cs.channels), feature_dim=cs.feature_dim, hidden_dim=cs.hidden_dim
+        ).to(device)
+    policy = Policy(
+        world.frame_shape, channels=list(ps.channels), feature_dim=ps.feature_dim, hidden_dim=ps.hidden_dim
+    ).to(device)
+    trainer = PolicyTrainer(
+        policy,
+        simulator,
+        catching.hold_command(world.params),
+        world.params.episode_steps,
+        catch_predictor=predictor,
+        scorer=scorer,
+        soft_catch_fn=world.soft_catch_score,
+        segment_steps=ps.segment_steps,
+        action_reg=ps.action_reg,
+        objective=ps.objective,
+    ).to(device)
     starts = catching.episode_starts(world, ps.batch_size, 0, cfg.data.n_observed)
     return trainer, (starts.frames.to(device), starts.states.to(device), cfg.data.n_observed), cfg.train.grad_clip
 
@@ -164,12 +186,17 @@ def measure(job: str, repeat: int, device) -> list[dict]:
             for p, s in steppers.items():
                 times[p].append(s.step()[0])
         best = {p: min(v) for p, v in times.items()}
-        rows.append({"job": job, "stage": stage, "float32_s": round(best["float32"], 4),
-                     "bfloat16_s": round(best["bfloat16"], 4),
-                     "speedup": round(best["float32"] / best["bfloat16"], 3),
-                     "first_loss": first["float32"],
-                     "first_loss_rel_diff":
-                         abs(first["bfloat16"] - first["float32"]) / max(abs(first["float32"]), 1e-30)})
+        rows.append(
+            {
+                "job": job,
+                "stage": stage,
+                "float32_s": round(best["float32"], 4),
+                "bfloat16_s": round(best["bfloat16"], 4),
+                "speedup": round(best["float32"] / best["bfloat16"], 3),
+                "first_loss": first["float32"],
+                "first_loss_rel_diff": abs(first["bfloat16"] - first["float32"]) / max(abs(first["float32"]), 1e-30),
+            }
+        )
     return rows
 
 
@@ -183,10 +210,19 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     rows = [row for job in args.jobs for row in measure(job, args.repeat, device)]
-    out = {"benchmark": "precision", "torch": torch.__version__, "threads": args.threads, "cpu": cpu_model(),
-           "cpu_count": os.cpu_count(), "machine": platform.machine(), "device": str(device),
-           "cpu_has_amx": cpu_has_amx(), "onednn_max_cpu_isa": os.environ.get("ONEDNN_MAX_CPU_ISA"),
-           "repeat": args.repeat, "results": rows}
+    out = {
+        "benchmark": "precision",
+        "torch": torch.__version__,
+        "threads": args.threads,
+        "cpu": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "machine": platform.machine(),
+        "device": str(device),
+        "cpu_has_amx": cpu_has_amx(),
+        "onednn_max_cpu_isa": os.environ.get("ONEDNN_MAX_CPU_ISA"),
+        "repeat": args.repeat,
+        "results": rows,
+    }
     if device.type == "cuda":
         out["gpu"] = torch.cuda.get_device_name(device)
     print(json.dumps(out, indent=2))

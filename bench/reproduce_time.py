@@ -68,14 +68,21 @@ def main() -> None:
         "finished_runs": len(ends),
         "sweep_wall_s": round(_time(sweep_end[-1]) - _time(starts[0]), 1) if sweep_end and starts else None,
         "end_to_end_wall_s": args.wall_s,
-        "outside_sweep_s": None if args.wall_s is None or not (sweep_end and starts)
+        "outside_sweep_s": None
+        if args.wall_s is None or not (sweep_end and starts)
         else round(args.wall_s - (_time(sweep_end[-1]) - _time(starts[0])), 1),
         "summed_run_s": round(totals["run"], 1),
         "shares": {k: round(totals[k] / totals["run"], 3) for k in ("data", "training", "analysis", "rest")}
-        if totals["run"] else None,
-        "per_experiment": {k: {"runs": v["runs"], "run_s": round(v["run_s"], 1),
-                               "phases_s": {p: round(s, 1) for p, s in sorted(v["phases_s"].items())}}
-                           for k, v in sorted(per.items())},
+        if totals["run"]
+        else None,
+        "per_experiment": {
+            k: {
+                "runs": v["runs"],
+                "run_s": round(v["run_s"], 1),
+                "phases_s": {p: round(s, 1) for p, s in sorted(v["phases_s"].items())},
+            }
+            for k, v in sorted(per.items())
+        },
     }
     print(json.dumps(out, indent=1))
 

@@ -74,12 +74,18 @@ def field_flops(B: int, T: int, C: int, H: int, W: int, k: int, k_in: int, n_obs
     lateral = 2 * B * S * C * C * k * k * H * W
     inp = 2 * B * n_in * C * k_in * k_in * H * W
     readout = 2 * B * S * C * H * W
-    return {"lateral": lateral, "input": inp, "readout": readout,
-            "forward": lateral + inp + readout, "step": 3 * lateral + 2 * inp + 3 * readout}
+    return {
+        "lateral": lateral,
+        "input": inp,
+        "readout": readout,
+        "forward": lateral + inp + readout,
+        "step": 3 * lateral + 2 * inp + 3 * readout,
+    }
 
 
-def matmul_rate(n: int, repeat: int, device: torch.device, dtype: torch.dtype = torch.float32,
-                tf32: bool = False) -> float:
+def matmul_rate(
+    n: int, repeat: int, device: torch.device, dtype: torch.dtype = torch.float32, tf32: bool = False
+) -> float:
     """Best GFLOP/s of an n x n matmul."""
     if device.type == "cuda":
         previous = torch.backends.cuda.matmul.allow_tf32
@@ -136,8 +142,9 @@ class Case:
     def __init__(self, name: str, variant: str, spec: dict, device: torch.device, amp: bool):
         self.name, self.variant, self.device, self.amp = name, variant, device, amp
         torch.manual_seed(0)
-        model = build_model("neural_field", frame_shape=spec["frame_shape"], motor_dim=spec["motor_dim"],
-                            **spec["kwargs"]).to(device)
+        model = build_model(
+            "neural_field", frame_shape=spec["frame_shape"], motor_dim=spec["motor_dim"], **spec["kwargs"]
+        ).to(device)
         self.frames = spec["frames"].to(device)  # (B, T, 1, H, W)
         self.motors = None if spec["motors"] is None else spec["motors"].to(device)  # (B, T, M)
         self.n_observed = spec["n_observed"]
@@ -145,12 +152,16 @@ class Case:
             model.rollout = types.MethodType(_readout_after_rollout, model)
         if variant == "channels_last_weights":
             model = model.to(memory_format=torch.channels_last)
-        state_layout = {"contiguous": torch.contiguous_format, "former": torch.contiguous_format,
-                        "channels_last_weights": torch.channels_last}.get(variant)
+        state_layout = {
+            "contiguous": torch.contiguous_format,
+            "former": torch.contiguous_format,
+            "channels_last_weights": torch.channels_last,
+        }.get(variant)
         if state_layout is not None:  # the state's layout, whatever the device's default
             init_state = model.init_state
             model.init_state = lambda batch, device=None: init_state(batch, device).contiguous(
-                memory_format=state_layout)
+                memory_format=state_layout
+            )
         elif variant == "compile":
             torch._dynamo.reset()  # compiled CPU kernels fix their thread count when generated
             model.update = torch.compile(model.update)
@@ -203,12 +214,29 @@ def make_spec(name: str, paper_batch: int) -> dict:
     B, T = batch or cfg.train.batch_size, seq_len or cfg.data.seq_len
     world = make_world(world_name, **cfg.data.world)
     r = generate(world, B, T, seed=0, actions="babbling" if world.action_dim else None)
-    return {"frame_shape": world.frame_shape, "motor_dim": world.action_dim, "kwargs": dict(cfg.model.kwargs),
-            "frames": r.frames, "motors": r.motors, "n_observed": cfg.data.n_observed, "batch": B, "seq_len": T}
+    return {
+        "frame_shape": world.frame_shape,
+        "motor_dim": world.action_dim,
+        "kwargs": dict(cfg.model.kwargs),
+        "frames": r.frames,
+        "motors": r.motors,
+        "n_observed": cfg.data.n_observed,
+        "batch": B,
+        "seq_len": T,
+    }
 
 
-def run_config(name: str, spec: dict, variants: list[str], threads: int, repeat: int, device: torch.device,
-               amp: bool, reference_gflops: float, reference) -> tuple[list[dict], dict, float]:
+def run_config(
+    name: str,
+    spec: dict,
+    variants: list[str],
+    threads: int,
+    repeat: int,
+    device: torch.device,
+    amp: bool,
+    reference_gflops: float,
+    reference,
+) -> tuple[list[dict], dict, float]:
     """Every variant's step at one thread count, and the lateral convolution alone.
 
     `reference()` times one matmul at the reference precision; it runs once in every round
@@ -242,9 +270,12 @@ def run_config(name: str, spec: dict, variants: list[str], threads: int, repeat:
             row["error"] = failed[v]
         else:
             t = times[v]
-            row.update(seconds_per_step=round(t, 4), gflops=round(flops["step"] / t / 1e9, 2),
-                       ratio_to_matmul=round(flops["step"] / t / 1e9 / reference_gflops, 3),
-                       first_step_s=round(first[v], 3))
+            row.update(
+                seconds_per_step=round(t, 4),
+                gflops=round(flops["step"] / t / 1e9, 2),
+                ratio_to_matmul=round(flops["step"] / t / 1e9 / reference_gflops, 3),
+                first_step_s=round(first[v], 3),
+            )
             if v != "eager" and "eager" in cases:  # the same loss, or the lever is not the same computation
                 row["loss_rel_diff_vs_eager"] = float(f"{abs(cases[v].loss / cases['eager'].loss - 1):.2e}")
             if v == "compile":
@@ -261,15 +292,33 @@ def describe(name: str, spec: dict) -> dict:
     _, H, W = spec["frame_shape"]
     kw = spec["kwargs"]
     C = kw.get("channels", 16)
-    spec["flops"] = flops = field_flops(spec["batch"], spec["seq_len"], C, H, W, kw.get("kernel_size", 7),
-                                        kw.get("input_kernel_size", 7), spec["n_observed"])
+    spec["flops"] = flops = field_flops(
+        spec["batch"],
+        spec["seq_len"],
+        C,
+        H,
+        W,
+        kw.get("kernel_size", 7),
+        kw.get("input_kernel_size", 7),
+        spec["n_observed"],
+    )
     torch.manual_seed(0)
-    n_params = count_parameters(build_model("neural_field", frame_shape=spec["frame_shape"],
-                                            motor_dim=spec["motor_dim"], **kw))
-    return {"config": name, "frame": [H, W], "channels": C, "motor_dim": spec["motor_dim"], "n_params": n_params,
-            "batch": spec["batch"], "seq_len": spec["seq_len"], "n_observed": spec["n_observed"],
-            "gflop_forward": round(flops["forward"] / 1e9, 3), "gflop_per_step": round(flops["step"] / 1e9, 3),
-            "lateral_share": round(3 * flops["lateral"] / flops["step"], 4)}
+    n_params = count_parameters(
+        build_model("neural_field", frame_shape=spec["frame_shape"], motor_dim=spec["motor_dim"], **kw)
+    )
+    return {
+        "config": name,
+        "frame": [H, W],
+        "channels": C,
+        "motor_dim": spec["motor_dim"],
+        "n_params": n_params,
+        "batch": spec["batch"],
+        "seq_len": spec["seq_len"],
+        "n_observed": spec["n_observed"],
+        "gflop_forward": round(flops["forward"] / 1e9, 3),
+        "gflop_per_step": round(flops["step"] / 1e9, 3),
+        "lateral_share": round(3 * flops["lateral"] / flops["step"], 4),
+    }
 
 
 def summarise(result: dict) -> dict:
@@ -290,24 +339,42 @@ def summarise(result: dict) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, nargs="+", default=None,
-                        help="torch thread counts to compare (default: 1 2 on the CPU, torch's default on CUDA)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        nargs="+",
+        default=None,
+        help="torch thread counts to compare (default: 1 2 on the CPU, torch's default on CUDA)",
+    )
     parser.add_argument("--repeat", type=int, default=3, help="timed steps per case; the best is reported")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     parser.add_argument("--amp", action="store_true", help="bfloat16 autocast for the field's step")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile of the field's update")
-    parser.add_argument("--no-layouts", action="store_true",
-                        help="skip the layout variants (contiguous, channels_last_weights)")
-    parser.add_argument("--tried", action="store_true",
-                        help="also the alternatives of the kept changes: euler_full, readout_after, former")
-    parser.add_argument("--variants", nargs="+", default=None, metavar="VARIANT",
-                        choices=("eager", "contiguous", "channels_last_weights", "compile", "euler_full",
-                                 "readout_after", "former"),
-                        help="exactly these variants beside eager (instead of the flags' selection)")
+    parser.add_argument(
+        "--no-layouts", action="store_true", help="skip the layout variants (contiguous, channels_last_weights)"
+    )
+    parser.add_argument(
+        "--tried",
+        action="store_true",
+        help="also the alternatives of the kept changes: euler_full, readout_after, former",
+    )
+    parser.add_argument(
+        "--variants",
+        nargs="+",
+        default=None,
+        metavar="VARIANT",
+        choices=("eager", "contiguous", "channels_last_weights", "compile", "euler_full", "readout_after", "former"),
+        help="exactly these variants beside eager (instead of the flags' selection)",
+    )
     parser.add_argument("--paper", action="store_true", help="also the paper-size arm field (45 x 120)")
     parser.add_argument("--paper-batch", type=int, default=8)
-    parser.add_argument("--configs", nargs="+", choices=sorted(CONFIGS), default=None,
-                        help="which fields (default: ballistic arm_quick, plus arm_paper with --paper)")
+    parser.add_argument(
+        "--configs",
+        nargs="+",
+        choices=sorted(CONFIGS),
+        default=None,
+        help="which fields (default: ballistic arm_quick, plus arm_paper with --paper)",
+    )
     parser.add_argument("--matmul-n", type=int, default=0, help="matmul side (0: 2048 on the CPU, 8192 on CUDA)")
     args = parser.parse_args()
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -315,9 +382,12 @@ def main() -> None:
     device = torch.device(args.device)
     threads = args.threads or ([1, 2] if device.type == "cpu" else [torch.get_num_threads()])
     configs = args.configs or (["ballistic", "arm_quick"] + (["arm_paper"] if args.paper else []))
-    variants = ["eager"] + ([] if args.no_layouts else ["contiguous", "channels_last_weights"]) \
-        + (["compile"] if args.compile else []) \
+    variants = (
+        ["eager"]
+        + ([] if args.no_layouts else ["contiguous", "channels_last_weights"])
+        + (["compile"] if args.compile else [])
         + (["euler_full", "readout_after", "former"] if args.tried else [])
+    )
     if args.variants:
         variants = ["eager"] + [v for v in args.variants if v != "eager"]
     n = args.matmul_n or (2048 if device.type == "cpu" else 8192)
@@ -349,17 +419,28 @@ def main() -> None:
                 torch.set_num_threads(row["threads"])
                 return matmul_rate(n, 1, device, dtype=dtype, tf32=ref_key == "tf32_gflops")
 
-            runs, conv, used = run_config(name, spec, variants, row["threads"], args.repeat, device, args.amp,
-                                          row[ref_key], reference)
+            runs, conv, used = run_config(
+                name, spec, variants, row["threads"], args.repeat, device, args.amp, row[ref_key], reference
+            )
             result["runs"] += runs
             result["lateral_conv_forward"].append(conv)
             result["matmul_reference_gflops"][str(row["threads"])] = round(used, 1)
         result["speedups"] = summarise(result)
         results.append(result)
-    out = {"benchmark": "throughput", "torch": torch.__version__, "threads": threads,
-           "cpu": cpu_model(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
-           "device": str(device), "amp": "bfloat16" if args.amp else None, "repeat": args.repeat,
-           "matmul_reference": ref_key, "matmul": matmul, "results": results}
+    out = {
+        "benchmark": "throughput",
+        "torch": torch.__version__,
+        "threads": threads,
+        "cpu": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "machine": platform.machine(),
+        "device": str(device),
+        "amp": "bfloat16" if args.amp else None,
+        "repeat": args.repeat,
+        "matmul_reference": ref_key,
+        "matmul": matmul,
+        "results": results,
+    }
     if device.type == "cuda":
         out["gpu"] = torch.cuda.get_device_name(device)
         out["cudnn_allow_tf32"] = torch.backends.cudnn.allow_tf32

@@ -61,17 +61,26 @@ def main() -> None:
                 hit = next((w for w, mse in c if mse < target), None)
                 seconds.append(hit)
             reached = [s for s in seconds if s is not None]
-            per_target.append({"target": target, "seconds_per_seed": seconds,
-                               "median_s": statistics.median(reached) if len(reached) == len(seconds) else None})
-        out["models"][m] = {"seeds": [p.name for p in ps], "final_mse": finals[m],
-                            "total_train_s": [curve(p / "world_model" / "metrics.jsonl")[-1][0] for p in ps],
-                            "to_target": per_target}
+            per_target.append(
+                {
+                    "target": target,
+                    "seconds_per_seed": seconds,
+                    "median_s": statistics.median(reached) if len(reached) == len(seconds) else None,
+                }
+            )
+        out["models"][m] = {
+            "seeds": [p.name for p in ps],
+            "final_mse": finals[m],
+            "total_train_s": [curve(p / "world_model" / "metrics.jsonl")[-1][0] for p in ps],
+            "to_target": per_target,
+        }
     nf = out["models"].get("neural_field")
     if nf:
         for v in out["models"].values():
             v["median_over_neural_field"] = [
                 (t["median_s"] / n["median_s"]) if t["median_s"] and n["median_s"] else None
-                for t, n in zip(v["to_target"], nf["to_target"])]
+                for t, n in zip(v["to_target"], nf["to_target"])
+            ]
     print(json.dumps(out, indent=1))
 
 

@@ -37,8 +37,9 @@ def main() -> None:
     ap.add_argument("--val-seed", type=int, default=4242)
     ap.add_argument("--n-val", type=int, default=128)
     args = ap.parse_args()
-    cfg = resolve("quick", "prediction", "ballistic", args.model, seed=0,
-                  overrides=["train.threads=1", *args.overrides])
+    cfg = resolve(
+        "quick", "prediction", "ballistic", args.model, seed=0, overrides=["train.threads=1", *args.overrides]
+    )
     world, train = datasets.dataset("ballistic", cfg.data.n_train, cfg.data.seq_len, cfg.seed)
     _, val = datasets.dataset("ballistic", args.n_val, cfg.data.seq_len, args.val_seed)
     n_obs = cfg.data.n_observed
@@ -50,24 +51,37 @@ def main() -> None:
         preds = m.rollout(val.frames, None, n_obs)  # (N, T-1, 1, H, W)
         blind = val.frames[:, n_obs:]  # (N, T - n_obs, 1, H, W)
         recon = m.decode(m.encode(blind.flatten(0, 1))).unflatten(0, blind.shape[:2])
-        return {"val_blind_mse": float(((preds[:, n_obs - 1:] - blind) ** 2).mean()),
-                "val_recon_mse": float(((recon - blind) ** 2).mean())}
+        return {
+            "val_blind_mse": float(((preds[:, n_obs - 1 :] - blind) ** 2).mean()),
+            "val_recon_mse": float(((recon - blind) ** 2).mean()),
+        }
 
     with tempfile.TemporaryDirectory() as run_dir:
         t0 = time.perf_counter()
         fit(model, cfg, run_dir, train, eval_fn=val_eval, progress=False)
         seconds = time.perf_counter() - t0
-        curve = [{"stage": r["stage"], "step": r["step"], **r["eval"]} for r in read_jsonl(f"{run_dir}/metrics.jsonl")
-                 if "eval" in r]
+        curve = [
+            {"stage": r["stage"], "step": r["step"], **r["eval"]}
+            for r in read_jsonl(f"{run_dir}/metrics.jsonl")
+            if "eval" in r
+        ]
     with torch.no_grad():
         preds = model.rollout(val.frames, None, n_obs)
     fm = evaluate(preds, val.frames, n_obs)["failure_modes"]
-    print(json.dumps({
-        "overrides": args.overrides, "train_seconds": round(seconds, 1), **val_eval(model),
-        "references": metrics.trivial_references(val.frames, n_obs),
-        "failure_modes": {k: fm[k] for k in ("median", "p95", "max", "teleport_rate_sequence")},
-        "threshold_px": TELEPORT_THRESHOLD_PX, "curve": curve, "torch": torch.__version__,
-    }))
+    print(
+        json.dumps(
+            {
+                "overrides": args.overrides,
+                "train_seconds": round(seconds, 1),
+                **val_eval(model),
+                "references": metrics.trivial_references(val.frames, n_obs),
+                "failure_modes": {k: fm[k] for k in ("median", "p95", "max", "teleport_rate_sequence")},
+                "threshold_px": TELEPORT_THRESHOLD_PX,
+                "curve": curve,
+                "torch": torch.__version__,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

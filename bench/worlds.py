@@ -28,9 +28,15 @@ def bench(world_name: str, n: int, steps: int, repeat: int) -> dict:
         t0 = time.perf_counter()
         generate(world, n, steps, seed=r, actions=actions)
         best = min(best, time.perf_counter() - t0)
-    return {"world": world_name, "frame": list(world.frame_shape), "n": n, "steps": steps,
-            "seconds": round(best, 3), "sequences_per_s": round(n / best, 1),
-            "frames_per_s": round(n * steps / best, 1)}
+    return {
+        "world": world_name,
+        "frame": list(world.frame_shape),
+        "n": n,
+        "steps": steps,
+        "seconds": round(best, 3),
+        "sequences_per_s": round(n / best, 1),
+        "frames_per_s": round(n * steps / best, 1),
+    }
 
 
 def main() -> None:
@@ -43,8 +49,18 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     results = [bench(name, args.n, args.steps, args.repeat) for name in WORLD_NAMES]
-    print(json.dumps({"benchmark": "worlds", "threads": torch.get_num_threads(), "torch": torch.__version__,
-                      "machine": platform.machine(), "results": results}, indent=2))
+    print(
+        json.dumps(
+            {
+                "benchmark": "worlds",
+                "threads": torch.get_num_threads(),
+                "torch": torch.__version__,
+                "machine": platform.machine(),
+                "results": results,
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

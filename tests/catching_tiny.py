@@ -22,17 +22,38 @@ def tiny_world(cls=ArmWorld, **overrides):
 
 
 def tiny_preset() -> dict:
-    return {"catching": {
-        "data": {"n_train": 8, "n_test": 4, "seq_len": 6, "n_observed": N_OBS, "world": dict(WORLD)},
-        "train": {"steps": 2, "batch_size": 4, "warmup_steps": 0, "checkpoint_every": 1, "log_every": 1},
-        "extra": {"eval_episodes": 6, "figure_episodes": 2, "analysis_sequences": 2,
-                  "catch_predictor": {"n_episodes": 8, "n_test_episodes": 4, "steps": 2, "batch_size": 4,
-                                      "channels": [4, 4], "feature_dim": 8, "hidden_dim": 8,
-                                      "counterfactual_balls": 1, "ball_removed_fraction": 0.5},
-                  "policy": {"n_starts": 4, "steps": 2, "batch_size": 2, "eval_every": 1,
-                             "channels": [4, 4], "feature_dim": 8, "hidden_dim": 8}},
-        "neural_field": {"model": {"kwargs": {"channels": 4}}, "train": {"grad_clip": 0.02}},
-    }}
+    return {
+        "catching": {
+            "data": {"n_train": 8, "n_test": 4, "seq_len": 6, "n_observed": N_OBS, "world": dict(WORLD)},
+            "train": {"steps": 2, "batch_size": 4, "warmup_steps": 0, "checkpoint_every": 1, "log_every": 1},
+            "extra": {
+                "eval_episodes": 6,
+                "figure_episodes": 2,
+                "analysis_sequences": 2,
+                "catch_predictor": {
+                    "n_episodes": 8,
+                    "n_test_episodes": 4,
+                    "steps": 2,
+                    "batch_size": 4,
+                    "channels": [4, 4],
+                    "feature_dim": 8,
+                    "hidden_dim": 8,
+                    "counterfactual_balls": 1,
+                    "ball_removed_fraction": 0.5,
+                },
+                "policy": {
+                    "n_starts": 4,
+                    "steps": 2,
+                    "batch_size": 2,
+                    "eval_every": 1,
+                    "channels": [4, 4],
+                    "feature_dim": 8,
+                    "hidden_dim": 8,
+                },
+            },
+            "neural_field": {"model": {"kwargs": {"channels": 4}}, "train": {"grad_clip": 0.02}},
+        }
+    }
 
 
 def tiny_config(model, overrides=()):

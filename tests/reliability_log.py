@@ -61,9 +61,17 @@ class Record:
     details: dict = field(default_factory=dict)
 
     def as_json(self) -> dict:
-        return {"test": self.test, "category": self.category, "fault": self.fault, "trials": self.trials,
-                "outcome": sanitize(self.outcome), "ok": self.ok, "bug": self.bug, "seconds": round(self.seconds, 2),
-                "details": json.loads(sanitize(json.dumps(self.details, default=str)))}
+        return {
+            "test": self.test,
+            "category": self.category,
+            "fault": self.fault,
+            "trials": self.trials,
+            "outcome": sanitize(self.outcome),
+            "ok": self.ok,
+            "bug": self.bug,
+            "seconds": round(self.seconds, 2),
+            "details": json.loads(sanitize(json.dumps(self.details, default=str))),
+        }
 
 
 def _first_line(exc: BaseException) -> str:

@@ -12,8 +12,12 @@ from nfwm.worlds import arm
 from nfwm.worlds.base import ParamError
 
 P = arm.ArmParams()
-MUSCLES_OFF = dict(stiffness_min_nm_per_rad=(0.0, 0.0), stiffness_max_nm_per_rad=(0.0, 0.0),
-                   damping_min_nms_per_rad=(0.0, 0.0), damping_max_nms_per_rad=(0.0, 0.0))
+MUSCLES_OFF = dict(
+    stiffness_min_nm_per_rad=(0.0, 0.0),
+    stiffness_max_nm_per_rad=(0.0, 0.0),
+    damping_min_nms_per_rad=(0.0, 0.0),
+    damping_max_nms_per_rad=(0.0, 0.0),
+)
 
 
 def gen(seed=0):
@@ -40,9 +44,13 @@ def test_energy_is_conserved_with_the_muscles_off(integrator):
     # frame step (200 steps = 0.4 s) keeps these starts clear of the joint limits,
     # which would otherwise take energy out.
     params = arm.ArmParams(**MUSCLES_OFF, dt_s=0.002, integrator=integrator)
-    state = torch.tensor([[0.05, -0.1, 0.0, 0.3, 0.0, 0.9, 0.0, 0.0, 0.0],
-                          [-0.05, 0.1, 0.0, -0.3, 0.0, 0.9, 0.0, 0.0, 0.0],
-                          [0.0, 0.05, 0.2, -0.3, 0.0, 0.9, 0.0, 0.0, 0.0]])
+    state = torch.tensor(
+        [
+            [0.05, -0.1, 0.0, 0.3, 0.0, 0.9, 0.0, 0.0, 0.0],
+            [-0.05, 0.1, 0.0, -0.3, 0.0, 0.9, 0.0, 0.0, 0.0],
+            [0.0, 0.05, 0.2, -0.3, 0.0, 0.9, 0.0, 0.0, 0.0],
+        ]
+    )
     e0 = arm.energy(state, params)
     lim = torch.tensor(params.joint_limit_rad)
     peak_speed = torch.zeros(len(state))
@@ -130,7 +138,7 @@ def test_ball_starts_at_random_x_at_the_top():
     y = state[:, arm.BALL_Y]
     assert (y - P.ball_start_height_m).abs().max() <= P.ball_start_height_spread_m + 1e-6
     assert (y > P.catch_line_height_m).all() and y.std() > 0
-    assert (state[:, arm.BALL_VY] <= 0).all() and (state[:, arm.OMEGA1:arm.OMEGA2 + 1] == 0).all()
+    assert (state[:, arm.BALL_VY] <= 0).all() and (state[:, arm.OMEGA1 : arm.OMEGA2 + 1] == 0).all()
     assert not arm.caught(state).any() and not arm.terminated(state).any()
 
 
@@ -155,7 +163,7 @@ def test_catch_needs_the_ball_in_range_and_then_the_ball_rides_on_the_hand():
     for _ in range(30):
         state = arm.step(state, torch.tensor([[0.2, -0.8, 0.2, 0.9]]), P)
         assert arm.caught(state)[0]
-        assert torch.allclose(state[0, arm.BALL_X:arm.BALL_Y + 1], arm.joints(state, P)[0, 2], atol=1e-6)
+        assert torch.allclose(state[0, arm.BALL_X : arm.BALL_Y + 1], arm.joints(state, P)[0, 2], atol=1e-6)
     assert (state[0, 0:2] - torch.tensor(low)).abs().max() > 0.3  # the arm did move
 
 
@@ -164,7 +172,7 @@ def test_an_uncaught_ball_stops_on_the_floor():
     action = torch.tensor([[0.5, 0.0, 0.5, 0.0]])
     state = hold(state, action, P, 40)
     assert not arm.caught(state)[0]
-    assert state[0, arm.BALL_Y] == 0 and (state[0, arm.BALL_VX:arm.BALL_VY + 1] == 0).all()
+    assert state[0, arm.BALL_Y] == 0 and (state[0, arm.BALL_VX : arm.BALL_VY + 1] == 0).all()
     assert not arm.in_range(state, P)[0]
 
 
@@ -277,16 +285,19 @@ def test_babbling_commands_are_in_range_and_smooth():
 # ----------------------------------------------------------------------------- parameters and calibration
 
 
-@pytest.mark.parametrize("override", [
-    dict(catch_radius_m=-0.01),
-    dict(joint_limit_rad=(1.2, 1.75)),  # the hand could reach below the floor
-    dict(forearm_length_m=0.6),  # the reach would leave the field at the top
-    dict(integrator="leapfrog"),
-    dict(stiffness_min_nm_per_rad=(100.0, 6.0)),  # min above max
-    dict(rest_angles_rad=(0.1,)),
-    dict(height=0),
-    dict(catch_line_height_m=0.95),
-])
+@pytest.mark.parametrize(
+    "override",
+    [
+        dict(catch_radius_m=-0.01),
+        dict(joint_limit_rad=(1.2, 1.75)),  # the hand could reach below the floor
+        dict(forearm_length_m=0.6),  # the reach would leave the field at the top
+        dict(integrator="leapfrog"),
+        dict(stiffness_min_nm_per_rad=(100.0, 6.0)),  # min above max
+        dict(rest_angles_rad=(0.1,)),
+        dict(height=0),
+        dict(catch_line_height_m=0.95),
+    ],
+)
 def test_invalid_parameters_raise(override):
     with pytest.raises(ParamError):
         arm.ArmParams(**override)

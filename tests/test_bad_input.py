@@ -54,15 +54,29 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-EXAMPLES = settings(max_examples=30, deadline=None, derandomize=True, database=None,
-                    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+EXAMPLES = settings(
+    max_examples=30,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 FEW = settings(EXAMPLES, max_examples=12)
 # Known bugs: stop at the first falsifying example, so the record shows it.
 FIRST_BUG = settings(FEW, report_multiple_bugs=False)
 # Overrides that keep a run that starts by mistake down to a second. A bad value under
 # test is passed after them, so it wins.
-TINY = ["train.steps=2", "data.n_train=4", "data.n_test=2", "data.seq_len=6", "train.batch_size=2",
-        "train.warmup_steps=0", "train.horizon_ramp_steps=0", "train.checkpoint_every=0", "train.eval_every=0"]
+TINY = [
+    "train.steps=2",
+    "data.n_train=4",
+    "data.n_test=2",
+    "data.seq_len=6",
+    "train.batch_size=2",
+    "train.warmup_steps=0",
+    "train.horizon_ramp_steps=0",
+    "train.checkpoint_every=0",
+    "train.eval_every=0",
+]
 BASE = tomllib.loads(PRESET)
 NAME = st.from_regex(r"\A[a-z][a-z0-9_]{0,14}\Z")
 
@@ -90,10 +104,30 @@ def dirs(tmp_path) -> Dirs:
     return Dirs(tmp_path / "examples")
 
 
-def train_argv(runs: Path, *sets: str, preset="quick", experiment="prediction", world=None, model="neural_field",
-               seed: int = 0, tiny: bool = True) -> list[str]:
-    argv = ["train", "--experiment", experiment, "--model", model, "--seed", str(seed), "--preset", str(preset),
-            "--runs", str(runs), "--no-progress"]
+def train_argv(
+    runs: Path,
+    *sets: str,
+    preset="quick",
+    experiment="prediction",
+    world=None,
+    model="neural_field",
+    seed: int = 0,
+    tiny: bool = True,
+) -> list[str]:
+    argv = [
+        "train",
+        "--experiment",
+        experiment,
+        "--model",
+        model,
+        "--seed",
+        str(seed),
+        "--preset",
+        str(preset),
+        "--runs",
+        str(runs),
+        "--no-progress",
+    ]
     if world:
         argv += ["--world", world]
     for text in (TINY if tiny else []) + list(sets):
@@ -122,7 +156,7 @@ def cli_error(capsys, argv: list[str], runs: Path, nothing_written: bool = True)
     assert "Traceback" not in err
     if nothing_written:
         assert written(runs) == [], f"written to the runs directory: {written(runs)[:6]}"
-    return lines[0][len("nfwm: error: "):]
+    return lines[0][len("nfwm: error: ") :]
 
 
 def write_preset(folder: Path, table: dict | None = None, text: str | bytes | None = None) -> Path:
@@ -138,8 +172,11 @@ def literal(value) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (int, float)):
-        return repr(value) if not (isinstance(value, float) and not math.isfinite(value)) else \
-            ("nan" if math.isnan(value) else ("inf" if value > 0 else "-inf"))
+        return (
+            repr(value)
+            if not (isinstance(value, float) and not math.isfinite(value))
+            else ("nan" if math.isnan(value) else ("inf" if value > 0 else "-inf"))
+        )
     if isinstance(value, str):
         return json.dumps(value)
     if isinstance(value, list):
@@ -152,9 +189,25 @@ def literal(value) -> str:
 # ---------------------------------------------------------------------------
 # Malformed preset files.
 
-BREAKERS = ["[prediction.train", "steps = ", "= 3", "steps = 3 3", 'lr = "unterminated', "lr = 1e-", "k = [1, 2",
-            "a.b = {", "steps = 1\nsteps = 2", "[prediction.data]", "x = 07", "y = 1__0", "z = tru", "[]",
-            "\x00 = 1", "w = 'a\nb'", "[prediction.train]\nsteps = 1"]
+BREAKERS = [
+    "[prediction.train",
+    "steps = ",
+    "= 3",
+    "steps = 3 3",
+    'lr = "unterminated',
+    "lr = 1e-",
+    "k = [1, 2",
+    "a.b = {",
+    "steps = 1\nsteps = 2",
+    "[prediction.data]",
+    "x = 07",
+    "y = 1__0",
+    "z = tru",
+    "[]",
+    "\x00 = 1",
+    "w = 'a\nb'",
+    "[prediction.train]\nsteps = 1",
+]
 
 
 def _breaks(text: bytes) -> bool:
@@ -169,22 +222,30 @@ def test_malformed_preset_toml_is_one_line_naming_the_position(capsys, dirs, rel
     lines = PRESET.splitlines()
 
     @EXAMPLES
-    @given(where=st.integers(0, len(lines)), breaker=st.sampled_from(BREAKERS + ["\udcff"]),
-           command=st.sampled_from(["train", "reproduce"]))
+    @given(
+        where=st.integers(0, len(lines)),
+        breaker=st.sampled_from(BREAKERS + ["\udcff"]),
+        command=st.sampled_from(["train", "reproduce"]),
+    )
     def check(where, breaker, command):
         text = "\n".join(lines[:where] + [breaker] + lines[where:]).encode("utf-8", errors="surrogateescape")
         assume(_breaks(text))
         folder = dirs.new()
         path, runs = write_preset(folder, text=text), folder / "runs"
-        argv = (train_argv(runs, preset=path) if command == "train"
-                else ["reproduce", "--preset", str(path), "--runs", str(runs), "--no-progress"])
+        argv = (
+            train_argv(runs, preset=path)
+            if command == "train"
+            else ["reproduce", "--preset", str(path), "--runs", str(runs), "--no-progress"]
+        )
         msg = cli_error(capsys, argv, runs)
         assert str(path) in msg and "not valid TOML" in msg
         assert any(w in msg for w in ("line", "position", "end of document")), msg
         r.trials += 1
 
-    with reliability.record("bad input", "malformed preset TOML (17 syntax errors and a non-UTF-8 byte at random "
-                                         "lines; train and reproduce)") as r:
+    with reliability.record(
+        "bad input",
+        "malformed preset TOML (17 syntax errors and a non-UTF-8 byte at random lines; train and reproduce)",
+    ) as r:
         check()
         r.outcome = "exit 2, one line naming the file and the line (or byte position), nothing written"
 
@@ -198,10 +259,16 @@ UNKNOWN_PLACES = {
     "[prediction]": (lambda d, k: d["prediction"].__setitem__(k, 1), "prediction.{k}", config.SECTIONS),
     "[prediction.train]": (lambda d, k: d["prediction"]["train"].__setitem__(k, 1), "train.{k}", None),
     "[prediction.data]": (lambda d, k: d["prediction"]["data"].__setitem__(k, 1), "data.{k}", None),
-    "[prediction.ballistic.train]": (lambda d, k: d["prediction"].setdefault("ballistic", {}).__setitem__(
-        "train", {k: 1}), "train.{k}", None),
-    "[prediction.neural_field.model]": (lambda d, k: d["prediction"].setdefault("neural_field", {}).__setitem__(
-        "model", {k: 1}), "model.{k}", ("kwargs",)),
+    "[prediction.ballistic.train]": (
+        lambda d, k: d["prediction"].setdefault("ballistic", {}).__setitem__("train", {k: 1}),
+        "train.{k}",
+        None,
+    ),
+    "[prediction.neural_field.model]": (
+        lambda d, k: d["prediction"].setdefault("neural_field", {}).__setitem__("model", {k: 1}),
+        "model.{k}",
+        ("kwargs",),
+    ),
     "[catching.train] (not selected)": (lambda d, k: d["catching"]["train"].__setitem__(k, 1), "train.{k}", None),
     "[sweep]": (lambda d, k: d["sweep"].__setitem__(k, 1), "sweep.{k}", tuple(SWEEP_DEFAULTS)),
 }
@@ -213,8 +280,11 @@ def _allowed(section: str) -> set:
 
 def test_unknown_keys_are_named_in_one_line(capsys, dirs, reliability):
     @EXAMPLES
-    @given(place=st.sampled_from(sorted(UNKNOWN_PLACES) + ["--set train.*", "--set data.*"]), key=NAME,
-           command=st.sampled_from(["train", "reproduce"]))
+    @given(
+        place=st.sampled_from(sorted(UNKNOWN_PLACES) + ["--set train.*", "--set data.*"]),
+        key=NAME,
+        command=st.sampled_from(["train", "reproduce"]),
+    )
     def check(place, key, command):
         folder = dirs.new()
         runs = folder / "runs"
@@ -242,8 +312,10 @@ def test_unknown_keys_are_named_in_one_line(capsys, dirs, reliability):
         assert f"'{named}'" in msg and "unknown key" in msg, msg
         r.trials += 1
 
-    with reliability.record("bad input", "unknown key (in 8 kinds of preset table, selected or not, and in "
-                                         "--set overrides; train and reproduce)") as r:
+    with reliability.record(
+        "bad input",
+        "unknown key (in 8 kinds of preset table, selected or not, and in --set overrides; train and reproduce)",
+    ) as r:
         check()
         r.outcome = "exit 2, one line quoting the full key and listing the allowed ones, nothing written"
 
@@ -251,9 +323,21 @@ def test_unknown_keys_are_named_in_one_line(capsys, dirs, reliability):
 # ---------------------------------------------------------------------------
 # Wrong types.
 
-INT_KEYS = ["data.n_train", "data.n_test", "data.seq_len", "data.n_observed", "train.steps", "train.batch_size",
-            "train.warmup_steps", "train.horizon_start", "train.horizon_ramp_steps", "train.checkpoint_every",
-            "train.log_every", "train.eval_every", "train.threads"]
+INT_KEYS = [
+    "data.n_train",
+    "data.n_test",
+    "data.seq_len",
+    "data.n_observed",
+    "train.steps",
+    "train.batch_size",
+    "train.warmup_steps",
+    "train.horizon_start",
+    "train.horizon_ramp_steps",
+    "train.checkpoint_every",
+    "train.log_every",
+    "train.eval_every",
+    "train.threads",
+]
 FLOAT_KEYS = ["train.lr", "train.grad_clip"]
 CHOICE_KEYS = {"train.lr_schedule": ("constant", "cosine"), "train.device": ("auto", "cpu", "cuda")}
 TABLE_KEYS = ["data.world", "model.kwargs", "extra"]
@@ -290,16 +374,21 @@ def test_wrong_types_are_named_in_one_line(capsys, dirs, reliability):
             argv = train_argv(runs, f"{key}={literal(value)}")
         else:
             table = json.loads(json.dumps(BASE))
-            layer = table["prediction"] if carrier == "preset [prediction]" else \
-                table["prediction"].setdefault("ballistic", {})
+            layer = (
+                table["prediction"]
+                if carrier == "preset [prediction]"
+                else table["prediction"].setdefault("ballistic", {})
+            )
             layer.setdefault(section, {})[name] = value
             argv = train_argv(runs, preset=write_preset(folder, table), tiny=False)
         msg = cli_error(capsys, argv, runs)
         assert f"{key} must be" in msg, msg
         r.trials += 1
 
-    with reliability.record("bad input", "wrong type (string, boolean, float, array, table for every typed key; "
-                                         "via --set and preset tables)") as r:
+    with reliability.record(
+        "bad input",
+        "wrong type (string, boolean, float, array, table for every typed key; via --set and preset tables)",
+    ) as r:
         check()
         r.outcome = "exit 2, one line `<key> must be <type>, got <value>`, nothing written"
 
@@ -307,9 +396,21 @@ def test_wrong_types_are_named_in_one_line(capsys, dirs, reliability):
 # ---------------------------------------------------------------------------
 # Out-of-range values.
 
-MINIMUM = {"data.n_train": 1, "data.n_test": 1, "data.seq_len": 2, "data.n_observed": 1, "train.steps": 1,
-           "train.batch_size": 1, "train.warmup_steps": 0, "train.horizon_start": 1, "train.horizon_ramp_steps": 0,
-           "train.checkpoint_every": 0, "train.log_every": 1, "train.eval_every": 0, "train.threads": 0}
+MINIMUM = {
+    "data.n_train": 1,
+    "data.n_test": 1,
+    "data.seq_len": 2,
+    "data.n_observed": 1,
+    "train.steps": 1,
+    "train.batch_size": 1,
+    "train.warmup_steps": 0,
+    "train.horizon_start": 1,
+    "train.horizon_ramp_steps": 0,
+    "train.checkpoint_every": 0,
+    "train.log_every": 1,
+    "train.eval_every": 0,
+    "train.threads": 0,
+}
 
 
 def test_out_of_range_values_are_named_in_one_line(capsys, dirs, reliability):
@@ -322,7 +423,7 @@ def test_out_of_range_values_are_named_in_one_line(capsys, dirs, reliability):
         extra_argv = []
         if kind == "integer":
             key = draw.draw(st.sampled_from(sorted(MINIMUM)))
-            value = draw.draw(st.integers(-10**6, MINIMUM[key] - 1))
+            value = draw.draw(st.integers(-(10**6), MINIMUM[key] - 1))
             sets, named = [f"{key}={value}"], f"{key}={value} is out of range"
         elif kind == "float":
             key = draw.draw(st.sampled_from(FLOAT_KEYS))
@@ -338,14 +439,17 @@ def test_out_of_range_values_are_named_in_one_line(capsys, dirs, reliability):
             b = draw.draw(st.integers(n + 1, n + 100))
             sets, named = [f"data.n_train={n}", f"train.batch_size={b}"], f"train.batch_size={b}"
         else:
-            seed = draw.draw(st.integers(-10**6, -1))
+            seed = draw.draw(st.integers(-(10**6), -1))
             sets, named, extra_argv = [], f"seed={seed}", ["--seed", str(seed)]
         msg = cli_error(capsys, train_argv(runs, *sets) + extra_argv, runs)
         assert msg.startswith(named), (msg, named)
         r.trials += 1
 
-    with reliability.record("bad input", "out-of-range value (every integer below its minimum, lr <= 0, negative "
-                                         "grad_clip, inf/nan, n_observed >= seq_len, batch > n_train, seed < 0)") as r:
+    with reliability.record(
+        "bad input",
+        "out-of-range value (every integer below its minimum, lr <= 0, negative "
+        "grad_clip, inf/nan, n_observed >= seq_len, batch > n_train, seed < 0)",
+    ) as r:
         check()
         r.outcome = "exit 2, one line starting `<key>=<value> is out of range` (or invalid), nothing written"
 
@@ -354,18 +458,34 @@ def test_out_of_range_values_are_named_in_one_line(capsys, dirs, reliability):
 # The world's parameters (data.world), including the arm's catch radius.
 
 WORLD_CASES = st.one_of(
-    st.tuples(st.just("catching"), st.just("arm"), st.just("catch_radius_m"),
-              st.one_of(st.just(0.0), st.floats(max_value=0.0, allow_nan=False), st.just(math.nan))),
-    st.tuples(st.just("prediction"), st.sampled_from(["ballistic", "puck"]),
-              st.sampled_from(["height", "width", "episode_steps"]), st.integers(-1000, 0)),
-    st.tuples(st.just("catching"), st.just("arm"), st.sampled_from(["height", "width", "episode_steps"]),
-              st.integers(-1000, 0)),
+    st.tuples(
+        st.just("catching"),
+        st.just("arm"),
+        st.just("catch_radius_m"),
+        st.one_of(st.just(0.0), st.floats(max_value=0.0, allow_nan=False), st.just(math.nan)),
+    ),
+    st.tuples(
+        st.just("prediction"),
+        st.sampled_from(["ballistic", "puck"]),
+        st.sampled_from(["height", "width", "episode_steps"]),
+        st.integers(-1000, 0),
+    ),
+    st.tuples(
+        st.just("catching"),
+        st.just("arm"),
+        st.sampled_from(["height", "width", "episode_steps"]),
+        st.integers(-1000, 0),
+    ),
 )
 
 
 def _world_argv(runs, experiment, world, param, value):
-    return train_argv(runs, f"data.world={{{param} = {literal(value)}}}", experiment=experiment,
-                      world=world if experiment == "prediction" else None)
+    return train_argv(
+        runs,
+        f"data.world={{{param} = {literal(value)}}}",
+        experiment=experiment,
+        world=world if experiment == "prediction" else None,
+    )
 
 
 def test_bad_world_parameters_are_named_in_one_line(capsys, dirs, reliability):
@@ -378,23 +498,30 @@ def test_bad_world_parameters_are_named_in_one_line(capsys, dirs, reliability):
         assert f"world parameter {param}=" in msg and "invalid" in msg, msg
         r.trials += 1
 
-    with reliability.record("bad input", "bad world parameter in data.world (zero or negative catch radius, "
-                                         "negative or zero sizes and episode length)") as r:
+    with reliability.record(
+        "bad input",
+        "bad world parameter in data.world (zero or negative catch radius, negative or zero sizes and episode length)",
+    ) as r:
         check()
         r.outcome = "exit 2, one line naming the parameter and its allowed range"
 
 
-WORLD_WRITES = ("a bad data.world is only checked when the experiment builds its world, after it has written "
-                "<run>/config.toml (prediction.py run(), catching.py run()); `nfwm reproduce` does not check it "
-                "before launching its trainings")
+WORLD_WRITES = (
+    "a bad data.world is only checked when the experiment builds its world, after it has written "
+    "<run>/config.toml (prediction.py run(), catching.py run()); `nfwm reproduce` does not check it "
+    "before launching its trainings"
+)
 
 
-@pytest.mark.parametrize("experiment, world, param, value", [("catching", "arm", "catch_radius_m", 0.0),
-                                                             ("prediction", "ballistic", "height", -3)])
+@pytest.mark.parametrize(
+    "experiment, world, param, value",
+    [("catching", "arm", "catch_radius_m", 0.0), ("prediction", "ballistic", "height", -3)],
+)
 def test_bad_world_parameters_write_nothing(capsys, tmp_path, experiment, world, param, value, reliability):
     runs = tmp_path / "runs"
-    with reliability.record("bad input", f"{param}={value} in data.world ({experiment}): nothing written",
-                            bug=WORLD_WRITES) as r:
+    with reliability.record(
+        "bad input", f"{param}={value} in data.world ({experiment}): nothing written", bug=WORLD_WRITES
+    ) as r:
         r.trials = 1
         cli_error(capsys, _world_argv(runs, experiment, world, param, value), runs)
         r.outcome = "nothing written"
@@ -405,27 +532,57 @@ def test_reproduce_refuses_a_bad_world_parameter_before_training(capsys, tmp_pat
     table["prediction"]["data"]["world"] = {"height": -3}
     table["sweep"]["seeds"] = 1
     path, runs = write_preset(tmp_path, table), tmp_path / "runs"
-    with reliability.record("bad input", "height=-3 in a preset's data.world, through `nfwm reproduce`",
-                            bug=WORLD_WRITES) as r:
+    with reliability.record(
+        "bad input", "height=-3 in a preset's data.world, through `nfwm reproduce`", bug=WORLD_WRITES
+    ) as r:
         r.trials = 1
-        cli_error(capsys, ["reproduce", "--preset", str(path), "--runs", str(runs), "--no-progress", "--no-report",
-                           "--set", "train.threads=1"], runs)
+        cli_error(
+            capsys,
+            [
+                "reproduce",
+                "--preset",
+                str(path),
+                "--runs",
+                str(runs),
+                "--no-progress",
+                "--no-report",
+                "--set",
+                "train.threads=1",
+            ],
+            runs,
+        )
         r.outcome = "exit 2 before any training, nothing written"
 
 
-SWEEP_NAMES = ("the [sweep] table's world and model lists are checked for their spelling only (sweep.py "
-               "_check_names, reproduce()): an unknown model or world is launched, and each training fails")
+SWEEP_NAMES = (
+    "the [sweep] table's world and model lists are checked for their spelling only (sweep.py "
+    "_check_names, reproduce()): an unknown model or world is launched, and each training fails"
+)
 
 
 def test_reproduce_refuses_an_unknown_model_in_the_sweep_table(capsys, tmp_path, reliability):
     table = json.loads(json.dumps(BASE))
     table["sweep"].update(prediction_models=["transformer"], seeds=1)
     path, runs = write_preset(tmp_path, table), tmp_path / "runs"
-    with reliability.record("bad input", "unknown model name in a preset's [sweep] table, through `nfwm reproduce`",
-                            bug=SWEEP_NAMES) as r:
+    with reliability.record(
+        "bad input", "unknown model name in a preset's [sweep] table, through `nfwm reproduce`", bug=SWEEP_NAMES
+    ) as r:
         r.trials = 1
-        msg = cli_error(capsys, ["reproduce", "--preset", str(path), "--runs", str(runs), "--no-progress",
-                                 "--no-report", "--set", "train.threads=1"], runs)
+        msg = cli_error(
+            capsys,
+            [
+                "reproduce",
+                "--preset",
+                str(path),
+                "--runs",
+                str(runs),
+                "--no-progress",
+                "--no-report",
+                "--set",
+                "train.threads=1",
+            ],
+            runs,
+        )
         assert "transformer" in msg
         r.outcome = "exit 2 before any training, nothing written"
 
@@ -433,14 +590,16 @@ def test_reproduce_refuses_an_unknown_model_in_the_sweep_table(capsys, tmp_path,
 # ---------------------------------------------------------------------------
 # The preset's [sweep] table and `--seeds`.
 
+
 def test_bad_sweep_settings_are_named_in_one_line(capsys, dirs, reliability):
     names = st.lists(st.sampled_from(["neural_field", "vae_lstm", "ballistic", "bad name", ""]), max_size=3)
 
     @EXAMPLES
     @given(st.data())
     def check(draw):
-        key = draw.draw(st.sampled_from(["seeds", "seeds", "prediction_models", "prediction_worlds", "experiments",
-                                         "--seeds"]))
+        key = draw.draw(
+            st.sampled_from(["seeds", "seeds", "prediction_models", "prediction_worlds", "experiments", "--seeds"])
+        )
         folder = dirs.new()
         runs = folder / "runs"
         table = json.loads(json.dumps(BASE))
@@ -449,24 +608,41 @@ def test_bad_sweep_settings_are_named_in_one_line(capsys, dirs, reliability):
             n = draw.draw(st.integers(-1000, 0))
             argv_extra, named = ["--seeds", str(n)], "seeds must be an integer >= 1"
         elif key == "seeds":
-            value = draw.draw(st.one_of(st.integers(-1000, 0), WORD, st.booleans(), st.floats(-5, 5, allow_nan=False),
-                                        st.lists(SMALL_INT, max_size=2)))
+            value = draw.draw(
+                st.one_of(
+                    st.integers(-1000, 0),
+                    WORD,
+                    st.booleans(),
+                    st.floats(-5, 5, allow_nan=False),
+                    st.lists(SMALL_INT, max_size=2),
+                )
+            )
             table["sweep"]["seeds"], named = value, "sweep.seeds"
         else:
             value = draw.draw(st.one_of(names, SMALL_INT, WORD))
             if key == "experiments":
                 value = value if not isinstance(value, list) else value + ["dreaming"]
-            assume(not (isinstance(value, list) and value and len(set(value)) == len(value)
-                        and all(v in ("neural_field", "vae_lstm", "ballistic") for v in value)))
+            assume(
+                not (
+                    isinstance(value, list)
+                    and value
+                    and len(set(value)) == len(value)
+                    and all(v in ("neural_field", "vae_lstm", "ballistic") for v in value)
+                )
+            )
             table["sweep"][key], named = value, f"sweep.{key}"
         path = write_preset(folder, table)
-        msg = cli_error(capsys, ["reproduce", "--preset", str(path), "--runs", str(runs), "--no-progress",
-                                 *argv_extra], runs)
+        msg = cli_error(
+            capsys, ["reproduce", "--preset", str(path), "--runs", str(runs), "--no-progress", *argv_extra], runs
+        )
         assert named in msg, msg
         r.trials += 1
 
-    with reliability.record("bad input", "bad [sweep] table (0 or negative seeds, wrong types, empty, duplicate or "
-                                         "malformed name lists) and --seeds <= 0") as r:
+    with reliability.record(
+        "bad input",
+        "bad [sweep] table (0 or negative seeds, wrong types, empty, duplicate or "
+        "malformed name lists) and --seeds <= 0",
+    ) as r:
         check()
         r.outcome = "exit 2, one line naming sweep.<key> (or --seeds), runs directory not created"
 
@@ -474,16 +650,23 @@ def test_bad_sweep_settings_are_named_in_one_line(capsys, dirs, reliability):
 # ---------------------------------------------------------------------------
 # Known gaps of the command line's input checks.
 
-MODEL_ARGS = ("model.kwargs and --model are only checked when the experiment builds the model, after it has "
-              "written <run>/config.toml, and the model's ValueError/TypeError is not an NfwmError: the command "
-              "line shows a traceback and exits 1 (prediction.py run(), cli.py main())")
+MODEL_ARGS = (
+    "model.kwargs and --model are only checked when the experiment builds the model, after it has "
+    "written <run>/config.toml, and the model's ValueError/TypeError is not an NfwmError: the command "
+    "line shows a traceback and exits 1 (prediction.py run(), cli.py main())"
+)
 EXTRA_UNCHECKED = "the prediction experiment never checks cfg.extra: an unknown extra.* key is accepted silently"
 
 
-@pytest.mark.parametrize("args, named", [(["--set", "model.kwargs.channels=-1"], "channels"),
-                                         (["--set", "model.kwargs.bogus=1"], "bogus"),
-                                         (["--model", "transformer"], "transformer")],
-                         ids=["channels=-1", "unknown-kwarg", "unknown-model"])
+@pytest.mark.parametrize(
+    "args, named",
+    [
+        (["--set", "model.kwargs.channels=-1"], "channels"),
+        (["--set", "model.kwargs.bogus=1"], "bogus"),
+        (["--model", "transformer"], "transformer"),
+    ],
+    ids=["channels=-1", "unknown-kwarg", "unknown-model"],
+)
 def test_bad_model_arguments_are_one_line_errors(capsys, tmp_path, args, named, reliability):
     runs = tmp_path / "runs"
     with reliability.record("bad input", f"bad model argument `{' '.join(args)}`", bug=MODEL_ARGS) as r:
@@ -496,8 +679,9 @@ def test_bad_model_arguments_are_one_line_errors(capsys, tmp_path, args, named, 
 
 def test_unknown_extra_key_of_the_prediction_experiment_is_refused(capsys, tmp_path, reliability):
     runs = tmp_path / "runs"
-    with reliability.record("bad input", "unknown key extra.bogus for the prediction experiment",
-                            bug=EXTRA_UNCHECKED) as r:
+    with reliability.record(
+        "bad input", "unknown key extra.bogus for the prediction experiment", bug=EXTRA_UNCHECKED
+    ) as r:
         r.trials = 1
         assert "extra.bogus" in cli_error(capsys, train_argv(runs, "extra.bogus=1"), runs)
         r.outcome = "exit 2, one line naming extra.bogus"
@@ -505,6 +689,7 @@ def test_unknown_extra_key_of_the_prediction_experiment_is_refused(capsys, tmp_p
 
 # ---------------------------------------------------------------------------
 # Damaged and foreign checkpoints: refused, never replaced.
+
 
 def run_dir(runs: Path, experiment="prediction", world="ballistic", model="neural_field", seed=0) -> Path:
     return run_dir_for(runs, experiment, world, model, seed)
@@ -533,25 +718,33 @@ def staged_run(trained: Path, target: Path, source=("ballistic", "neural_field")
 
 
 def files_of(folder: Path) -> dict:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()
-            and p.name != ".train.lock"}
+    return {
+        str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file() and p.name != ".train.lock"
+    }
 
 
 def damage():
     def flip(d, i, bit):
         i %= len(d)
-        return d[:i] + bytes([d[i] ^ (1 << bit)]) + d[i + 1:]
+        return d[:i] + bytes([d[i] ^ (1 << bit)]) + d[i + 1 :]
 
     return st.one_of(
         st.builds(lambda n: ("truncated", lambda d: d[: n % len(d)]), st.integers(0, 10**7)),
         st.builds(lambda i, b: ("bit flipped", lambda d: flip(d, i, b)), st.integers(0, 10**7), st.integers(0, 7)),
         st.builds(lambda g: ("garbage appended", lambda d: d + g), st.binary(min_size=1, max_size=64)),
-        st.builds(lambda i, g: ("overwritten", lambda d: d[: i % len(d)] + g + d[i % len(d) + len(g):]),
-                  st.integers(0, 10**7), st.binary(min_size=1, max_size=32)),
+        st.builds(
+            lambda i, g: ("overwritten", lambda d: d[: i % len(d)] + g + d[i % len(d) + len(g) :]),
+            st.integers(0, 10**7),
+            st.binary(min_size=1, max_size=32),
+        ),
         st.builds(lambda g: ("replaced by other bytes", lambda d: g), st.binary(max_size=300)),
-        st.builds(lambda v: ("another format version", lambda d: d.replace(b"NFWM-CHECKPOINT 1\n",
-                                                                          b"NFWM-CHECKPOINT %d\n" % v, 1)),
-                  st.integers(0, 10**6).filter(lambda v: v != checkpoint.FORMAT_VERSION)),
+        st.builds(
+            lambda v: (
+                "another format version",
+                lambda d: d.replace(b"NFWM-CHECKPOINT 1\n", b"NFWM-CHECKPOINT %d\n" % v, 1),
+            ),
+            st.integers(0, 10**6).filter(lambda v: v != checkpoint.FORMAT_VERSION),
+        ),
     )
 
 
@@ -576,8 +769,11 @@ def test_damaged_checkpoints_are_refused_and_left_as_they_are(capsys, trained, d
         kinds[name] = kinds.get(name, 0) + 1
         r.trials += 1
 
-    with reliability.record("bad input", "damaged checkpoint.pt (truncated, bit flips, garbage, overwritten, "
-                                         "other bytes, another format version) under `nfwm train`") as r:
+    with reliability.record(
+        "bad input",
+        "damaged checkpoint.pt (truncated, bit flips, garbage, overwritten, "
+        "other bytes, another format version) under `nfwm train`",
+    ) as r:
         check()
         r.details = {"damage": kinds}
         r.outcome = "exit 2, one line naming the file and saying to delete it; every file byte-identical after"
@@ -595,13 +791,16 @@ def _with_payload(data: bytes, edit) -> bytes:
     return b"NFWM-CHECKPOINT %d\n" % checkpoint.FORMAT_VERSION + checkpoint.sha256_bytes(body).encode() + b"\n" + body
 
 
-@pytest.mark.parametrize("case, needle", [
-    ("another model (a VAE-LSTM's)", "is of model 'vae_lstm'"),
-    ("another world (a puck run's)", "differs in: world"),
-    ("another config (train.lr)", "differs in: train.lr"),
-    ("a payload of another format version", "not a version 1 checkpoint"),
-    ("a payload that is not plain data", "not plain data"),
-])
+@pytest.mark.parametrize(
+    "case, needle",
+    [
+        ("another model (a VAE-LSTM's)", "is of model 'vae_lstm'"),
+        ("another world (a puck run's)", "differs in: world"),
+        ("another config (train.lr)", "differs in: train.lr"),
+        ("a payload of another format version", "not a version 1 checkpoint"),
+        ("a payload that is not plain data", "not plain data"),
+    ],
+)
 def test_foreign_checkpoints_are_refused_and_left_as_they_are(capsys, trained, tmp_path, case, needle, reliability):
     target = tmp_path / "runs"
     sets = []
@@ -629,9 +828,12 @@ def test_foreign_checkpoints_are_refused_and_left_as_they_are(capsys, trained, t
 # ---------------------------------------------------------------------------
 # Damaged and foreign dataset caches: regenerated, and the data is always right.
 
+
 def _same_rollout(a, b) -> bool:
-    return all((x is None and y is None) or torch.equal(x, y)
-               for x, y in ((getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a)))
+    return all(
+        (x is None and y is None) or torch.equal(x, y)
+        for x, y in ((getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
+    )
 
 
 @pytest.fixture(scope="module")
@@ -668,17 +870,28 @@ def test_damaged_dataset_caches_are_regenerated(dirs, good_cache, caplog, reliab
             outcomes["harmless damage (same data loaded)"] += 1
         r.trials += 1
 
-    with reliability.record("bad input", "damaged dataset cache (truncated, bit flips, garbage, overwritten, "
-                                         "other bytes)") as r:
+    with reliability.record(
+        "bad input", "damaged dataset cache (truncated, bit flips, garbage, overwritten, other bytes)"
+    ) as r:
         check()
         r.details = outcomes
-        r.outcome = (f"the data returned always equals a fresh simulation; {outcomes['regenerated']} regenerated "
-                     f"(warning naming the file), {outcomes['harmless damage (same data loaded)']} loaded unchanged "
-                     f"(damage outside what the loader reads)")
+        r.outcome = (
+            f"the data returned always equals a fresh simulation; {outcomes['regenerated']} regenerated "
+            f"(warning naming the file), {outcomes['harmless damage (same data loaded)']} loaded unchanged "
+            f"(damage outside what the loader reads)"
+        )
 
 
-@pytest.mark.parametrize("case", ["another world's cache", "another size's cache", "another format version",
-                                  "a torch file of other content", "an empty file"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "another world's cache",
+        "another size's cache",
+        "another format version",
+        "a torch file of other content",
+        "an empty file",
+    ],
+)
 def test_foreign_dataset_caches_are_regenerated(tmp_path, good_cache, caplog, case, reliability):
     world, fresh, name, good = good_cache
     path = tmp_path / name
@@ -738,8 +951,11 @@ WRONG_DTYPES = [torch.float64, torch.float16, torch.bfloat16, torch.int64, torch
 def models():
     torch.manual_seed(0)
     small = {"neural_field": {"channels": 8}, "conv_lstm": {"hidden_channels": 4}, "vae_lstm": {"hidden_dim": 16}}
-    return {(name, w): build_model(name, frame_shape=shape, motor_dim=m, **small.get(name, {}))
-            for name in sorted(MODELS) for w, (shape, m) in SETTINGS.items()}
+    return {
+        (name, w): build_model(name, frame_shape=shape, motor_dim=m, **small.get(name, {}))
+        for name in sorted(MODELS)
+        for w, (shape, m) in SETTINGS.items()
+    }
 
 
 def _mutated_shape(draw, shape: tuple, protected: tuple = ()) -> tuple:
@@ -772,24 +988,38 @@ def test_wrong_frames_and_motors_raise_value_error_naming_the_shape(models, reli
         wrong = draw(st.sampled_from(["shape", "dtype"]))
         assume(not (api.endswith("motor") or api.endswith("motors")) or m)
         if api == "rollout frames":
-            bad = torch.rand(_mutated_shape(draw, (B, T, c, h, w), protected=(0,))) if wrong == "shape" else \
-                frames.to(draw(st.sampled_from(WRONG_DTYPES)))
+            bad = (
+                torch.rand(_mutated_shape(draw, (B, T, c, h, w), protected=(0,)))
+                if wrong == "shape"
+                else frames.to(draw(st.sampled_from(WRONG_DTYPES)))
+            )
             if wrong == "shape" and bad.dim() == 5 and tuple(bad.shape[2:]) == (c, h, w) and bad.shape[1] >= 2:
                 assume(False)  # only T or B changed: still valid
             call, expected = (lambda: model.rollout(bad, motors, 1)), f"(B, T, {c}, {h}, {w})"
         elif api == "rollout motors":
-            bad = torch.rand(_mutated_shape(draw, (B, T, m))) if wrong == "shape" else \
-                motors.to(draw(st.sampled_from(WRONG_DTYPES)))
-            call, expected = (lambda: model.rollout(frames, bad, 1)), (f"(B={B}, T={T}, {m})" if wrong == "shape"
-                                                                        else f"(B, T, {m})")
+            bad = (
+                torch.rand(_mutated_shape(draw, (B, T, m)))
+                if wrong == "shape"
+                else motors.to(draw(st.sampled_from(WRONG_DTYPES)))
+            )
+            call, expected = (
+                (lambda: model.rollout(frames, bad, 1)),
+                (f"(B={B}, T={T}, {m})" if wrong == "shape" else f"(B, T, {m})"),
+            )
         elif api == "step frame":
-            bad = torch.rand(_mutated_shape(draw, (B, c, h, w), protected=(0,))) if wrong == "shape" else \
-                frames[:, 0].to(draw(st.sampled_from(WRONG_DTYPES)))
+            bad = (
+                torch.rand(_mutated_shape(draw, (B, c, h, w), protected=(0,)))
+                if wrong == "shape"
+                else frames[:, 0].to(draw(st.sampled_from(WRONG_DTYPES)))
+            )
             call = lambda: model.step(model.init_state(B), bad, motors[:, 0] if m else None)  # noqa: E731
             expected = f"(B, {c}, {h}, {w})" if wrong == "shape" else "torch.float32"
         else:
-            bad = torch.rand(_mutated_shape(draw, (B, m))) if wrong == "shape" else \
-                motors[:, 0].to(draw(st.sampled_from(WRONG_DTYPES)))
+            bad = (
+                torch.rand(_mutated_shape(draw, (B, m)))
+                if wrong == "shape"
+                else motors[:, 0].to(draw(st.sampled_from(WRONG_DTYPES)))
+            )
             call = lambda: model.step(model.init_state(B), frames[:, 0], bad)  # noqa: E731
             expected = f"(B={B}, {m})" if wrong == "shape" else "torch.float32"
         with pytest.raises(ValueError) as err:
@@ -798,24 +1028,27 @@ def test_wrong_frames_and_motors_raise_value_error_naming_the_shape(models, reli
         counts[f"{api} {wrong}"] = counts.get(f"{api} {wrong}", 0) + 1
         r.trials += 1
 
-    with reliability.record("bad input", "frames / motors of the wrong shape or dtype to model.rollout and "
-                                         "model.step (3 models x ballistic and arm)") as r:
+    with reliability.record(
+        "bad input",
+        "frames / motors of the wrong shape or dtype to model.rollout and model.step (3 models x ballistic and arm)",
+    ) as r:
         check()
         r.details = counts
         r.outcome = "ValueError naming the expected shape (the dtype for model.step's dtype errors)"
 
 
-ENV_ACTIONS = ("the arm's World.step and the ArmCatch-v0 env do not check the action: a (B, 3) command is used "
-               "silently (worlds/arm.py step(), command_gains()), a wrong-size env action raises RuntimeError from "
-               "reshape, a (2, 2) or NaN action is accepted (envs.py NfwmEnv.step)")
+ENV_ACTIONS = (
+    "the arm's World.step and the ArmCatch-v0 env do not check the action: a (B, 3) command is used "
+    "silently (worlds/arm.py step(), command_gains()), a wrong-size env action raises RuntimeError from "
+    "reshape, a (2, 2) or NaN action is accepted (envs.py NfwmEnv.step)"
+)
 
 
 def test_wrong_actions_to_the_arm_env_raise_value_error_naming_the_shape(reliability):
     env = gym.make("nfwm/ArmCatch-v0")
 
     @FIRST_BUG
-    @given(shape=st.lists(st.integers(1, 5), max_size=3).map(tuple).filter(lambda s: s != (4,)),
-           nan=st.booleans())
+    @given(shape=st.lists(st.integers(1, 5), max_size=3).map(tuple).filter(lambda s: s != (4,)), nan=st.booleans())
     def check(shape, nan):
         env.reset(seed=0)
         action = np.full(shape, np.nan if nan else 0.5, np.float32)
@@ -830,8 +1063,9 @@ def test_wrong_actions_to_the_arm_env_raise_value_error_naming_the_shape(reliabi
             raise AssertionError(f"{what}: {type(exc).__name__}: {exc}") from None
         raise AssertionError(f"{what}: accepted")
 
-    with reliability.record("bad input", "ArmCatch-v0 env.step with an action of the wrong shape",
-                            bug=ENV_ACTIONS) as r:
+    with reliability.record(
+        "bad input", "ArmCatch-v0 env.step with an action of the wrong shape", bug=ENV_ACTIONS
+    ) as r:
         check()
         r.outcome = "ValueError naming (4,)"
 
@@ -863,7 +1097,8 @@ def test_wrong_actions_to_the_arm_world_raise_value_error_naming_the_shape(relia
             raise AssertionError(f"{what}: {type(exc).__name__}: {exc}") from None
         raise AssertionError(f"{what}: accepted")
 
-    with reliability.record("bad input", "arm World.step with an action or state of the wrong shape or dtype",
-                            bug=ENV_ACTIONS) as r:
+    with reliability.record(
+        "bad input", "arm World.step with an action or state of the wrong shape or dtype", bug=ENV_ACTIONS
+    ) as r:
         check()
         r.outcome = "ValueError naming the expected shape"

@@ -13,14 +13,23 @@ JOBS = ["catching/vae_lstm", "catch_predictor", "policy/physics", "policy/vae_ls
 
 
 def test_precision_benchmark_times_each_job_in_both_precisions():
-    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "precision.py"), "--jobs", *JOBS, "--repeat", "1"],
-                          capture_output=True, text=True, cwd=ROOT / "bench", timeout=600)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "precision.py"), "--jobs", *JOBS, "--repeat", "1"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT / "bench",
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     rows = out["results"]
-    assert [(r["job"], r["stage"]) for r in rows] == [("catching/vae_lstm", "vae"), ("catching/vae_lstm", "lstm"),
-                                                      ("catch_predictor", "catch"), ("policy/physics", "policy"),
-                                                      ("policy/vae_lstm", "policy")]
+    assert [(r["job"], r["stage"]) for r in rows] == [
+        ("catching/vae_lstm", "vae"),
+        ("catching/vae_lstm", "lstm"),
+        ("catch_predictor", "catch"),
+        ("policy/physics", "policy"),
+        ("policy/vae_lstm", "policy"),
+    ]
     for r in rows:
         assert r["float32_s"] > 0 and r["bfloat16_s"] > 0 and r["speedup"] > 0
         # Same weights, same batch: the two first losses agree to bfloat16's rounding.

@@ -38,8 +38,9 @@ def tiny_parts(world, seed=0):
 
 def trainer_for(world, field, predictor, policy, **kw):
     sim = PhysicsSimulator(world) if field is None else WorldModelSimulator(field)
-    return PolicyTrainer(policy, sim, catching.hold_command(world.params), world.params.episode_steps,
-                         catch_predictor=predictor, **kw)
+    return PolicyTrainer(
+        policy, sim, catching.hold_command(world.params), world.params.episode_steps, catch_predictor=predictor, **kw
+    )
 
 
 def snapshot(module):
@@ -55,6 +56,7 @@ def policy_grads(trainer, starts):
 
 # ---- the frozen simulator ---------------------------------------------------------------------
 
+
 def test_policy_training_never_updates_the_world_model_or_the_catch_predictor(tmp_path, monkeypatch):
     world = tiny_world()
     field, predictor, policy, starts = tiny_parts(world)
@@ -69,8 +71,20 @@ def test_policy_training_never_updates_the_world_model_or_the_catch_predictor(tm
 
     monkeypatch.setattr(torch.optim, "Adam", RecordingAdam)
     cfg = tiny_config("neural_field")
-    scfg = catching.stage_config(cfg, "policy", dict(policy.hparams), steps=3, batch_size=2, lr=1e-2, grad_clip=1.0,
-                                 n_train=4, seq_len=N_OBS + 1, eval_every=0, extra={}, upstream="x")
+    scfg = catching.stage_config(
+        cfg,
+        "policy",
+        dict(policy.hparams),
+        steps=3,
+        batch_size=2,
+        lr=1e-2,
+        grad_clip=1.0,
+        n_train=4,
+        seq_len=N_OBS + 1,
+        eval_every=0,
+        extra={},
+        upstream="x",
+    )
     stages.fit(trainer, scfg, tmp_path / "policy", starts, progress=False)
 
     in_optimiser = {id(p) for opt in optimisers for g in opt.param_groups for p in g["params"]}
@@ -140,9 +154,16 @@ def test_physics_gradient_flows_through_the_true_simulator():
     _, predictor, policy, starts = tiny_parts(world)
     for scorer in ("catch_predictor", "soft_catch"):
         seen.clear()
-        trainer = PolicyTrainer(policy, PhysicsSimulator(world), catching.hold_command(world.params),
-                                world.params.episode_steps, catch_predictor=predictor, scorer=scorer,
-                                soft_catch_fn=world.soft_catch_score, action_reg=0.0)
+        trainer = PolicyTrainer(
+            policy,
+            PhysicsSimulator(world),
+            catching.hold_command(world.params),
+            world.params.episode_steps,
+            catch_predictor=predictor,
+            scorer=scorer,
+            soft_catch_fn=world.soft_catch_score,
+            action_reg=0.0,
+        )
         grads = policy_grads(trainer, starts)
         assert grads.abs().sum() > 0, scorer
         # Every state after the policy's first command (t = N_OBS - 1) passes gradient back.
@@ -158,7 +179,7 @@ def test_loss_is_minus_the_mean_predicted_catch_probability_plus_the_action_regu
     loss, logs = trainer.stage_loss("policy", starts.frames, starts.states, N_OBS)
     out = trainer.rollout(starts.frames, starts.states, N_OBS)
     prob = torch.sigmoid(predictor(out["views"]))  # (B, T)
-    reg = out["raw"][:, N_OBS - 1:].pow(2).mean()
+    reg = out["raw"][:, N_OBS - 1 :].pow(2).mean()
     assert torch.allclose(loss, -prob.mean() + 0.5 * reg)
     assert logs["catch_value"] == pytest.approx(prob.mean().item())
     # The hold command drives the steps whose frames the world model observes.
@@ -174,7 +195,7 @@ def test_smoothness_term_is_the_mean_squared_change_of_the_driven_commands():
     smooth = trainer_for(world, field, predictor, policy, action_reg=0.5, smoothness_reg=2.0)
     base, _ = plain.stage_loss("policy", starts.frames, starts.states, N_OBS)
     loss, logs = smooth.stage_loss("policy", starts.frames, starts.states, N_OBS)
-    a = smooth.rollout(starts.frames, starts.states, N_OBS)["actions"][:, N_OBS - 1:]  # driven steps only
+    a = smooth.rollout(starts.frames, starts.states, N_OBS)["actions"][:, N_OBS - 1 :]  # driven steps only
     jerk = (a[:, 1:] - a[:, :-1]).pow(2).mean()
     assert torch.allclose(loss, base + 2.0 * jerk) and logs["smoothness"] == pytest.approx(jerk.item())
     with pytest.raises(ValueError, match="smoothness_reg"):
@@ -195,8 +216,9 @@ def test_imagined_physics_episode_replays_the_real_one():
     _, _, policy, starts = tiny_parts(world)
     hold = catching.hold_command(world.params)
     with torch.no_grad():
-        out = imagine(policy, PhysicsSimulator(world), starts.frames, starts.states, hold, N_OBS,
-                      world.params.episode_steps)
+        out = imagine(
+            policy, PhysicsSimulator(world), starts.frames, starts.states, hold, N_OBS, world.params.episode_steps
+        )
     real = catching.deploy(world, PolicyController(policy, hold, N_OBS), starts.states[:, 0])
     assert torch.allclose(out["views"], real.frames, atol=1e-6)
     assert torch.allclose(out["actions"], real.motors[:, :-1], atol=1e-6)
@@ -209,8 +231,13 @@ def test_a_bfloat16_policy_step_keeps_the_simulators_in_float32(simulator):
     takes float32 commands and the true physics integrates in float32."""
     world = tiny_world()
     field, predictor, policy, starts = tiny_parts(world)
-    model = None if simulator == "physics" else field if simulator == "neural_field" else \
-        build_model("vae_lstm", frame_shape=world.frame_shape, motor_dim=4, hidden_dim=16)
+    model = (
+        None
+        if simulator == "physics"
+        else field
+        if simulator == "neural_field"
+        else build_model("vae_lstm", frame_shape=world.frame_shape, motor_dim=4, hidden_dim=16)
+    )
     trainer = trainer_for(world, model, predictor, policy)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = trainer.rollout(starts.frames, starts.states, N_OBS)
@@ -221,13 +248,18 @@ def test_a_bfloat16_policy_step_keeps_the_simulators_in_float32(simulator):
     if simulator == "physics":
         assert out["states"].dtype == torch.float32
         with torch.no_grad():  # the same commands in float32 give the same states to float32 rounding
-            replay = world.simulate(len(starts.states), world.params.episode_steps, torch.Generator(),
-                                    actions=torch.cat([out["actions"], out["actions"][:, -1:]], dim=1),
-                                    state=starts.states[:, 0])
+            replay = world.simulate(
+                len(starts.states),
+                world.params.episode_steps,
+                torch.Generator(),
+                actions=torch.cat([out["actions"], out["actions"][:, -1:]], dim=1),
+                state=starts.states[:, 0],
+            )
         torch.testing.assert_close(out["states"], replay.states, rtol=1e-5, atol=1e-6)
 
 
 # ---- deployment -------------------------------------------------------------------------------
+
 
 def test_evaluation_episodes_are_fixed_and_shared():
     world = tiny_world()
@@ -265,7 +297,7 @@ def test_settings_are_checked():
     with pytest.raises(NfwmError, match="extra.policy.stepz"):
         catching.settings(tiny_config("physics", ["extra.policy.stepz=3"]))
     with pytest.raises(NfwmError, match="extra.physics_scorer"):
-        catching.settings(tiny_config("physics", ["extra.physics_scorer=\"oracle\""]))
+        catching.settings(tiny_config("physics", ['extra.physics_scorer="oracle"']))
     with pytest.raises(NfwmError, match="arm world"):
         catching.check_config(resolve(tiny_preset(), "catching", "ballistic", "neural_field"))
 
@@ -296,6 +328,7 @@ def test_catch_targets_are_caught_by_t_or_the_soft_catch_trace():
 
 # ---- the catch predictor must look at the ball ------------------------------------------------
 
+
 def test_counterfactual_and_ball_removed_replays_keep_the_motion_and_change_the_ball():
     world = make_world("arm", height=23, width=60, dt_s=0.02, episode_steps=24, substeps=1)
     s = catching.CatchPredictorSettings(counterfactual_balls=1, ball_removed_fraction=0.5)
@@ -304,7 +337,7 @@ def test_counterfactual_and_ball_removed_replays_keep_the_motion_and_change_the_
     base = catching.exploratory_episodes(world, n, seed=3, n_observed=N_OBS, s=s)
     assert len(r.frames) == n + n + n // 2
     assert torch.equal(r.states[:n], base.states)
-    replay, removed = r[n:2 * n], r[2 * n:]
+    replay, removed = r[n : 2 * n], r[2 * n :]
     # The same commands and (the ball being massless) the same arm motion, another ball.
     assert torch.equal(replay.motors, base.motors) and torch.equal(removed.motors, base.motors[: n // 2])
     assert torch.allclose(replay.states[..., :4], base.states[..., :4])
@@ -376,8 +409,8 @@ def test_log_soft_catch_score_is_the_log_of_the_score_and_keeps_its_gradient_far
     states = r.states.clone().requires_grad_(True)
     far = states.clone()
     far_states = torch.cat([far[..., :4], far[..., 4:5] + 5.0, far[..., 5:]], dim=-1)  # every ball 5 m to the side
-    g_log, = torch.autograd.grad(world.soft_catch_log_score(far_states).sum(), states)
-    g, = torch.autograd.grad(world.soft_catch_score(far_states).sum(), states)
+    (g_log,) = torch.autograd.grad(world.soft_catch_log_score(far_states).sum(), states)
+    (g,) = torch.autograd.grad(world.soft_catch_score(far_states).sum(), states)
     assert float(g.abs().sum()) == 0.0 and float(g_log[..., :2].abs().sum()) > 0
 
 
@@ -385,16 +418,31 @@ def test_the_physics_policy_can_maximise_the_log_soft_score():
     world = tiny_world()
     _, _, policy, starts = tiny_parts(world)
     hold = catching.hold_command(world.params)
-    trainer = PolicyTrainer(policy, PhysicsSimulator(world), hold, world.params.episode_steps, scorer="soft_catch",
-                            soft_catch_fn=world.soft_catch_score, soft_catch_log_fn=world.soft_catch_log_score,
-                            objective="final_log_prob", action_reg=0.0)
+    trainer = PolicyTrainer(
+        policy,
+        PhysicsSimulator(world),
+        hold,
+        world.params.episode_steps,
+        scorer="soft_catch",
+        soft_catch_fn=world.soft_catch_score,
+        soft_catch_log_fn=world.soft_catch_log_score,
+        objective="final_log_prob",
+        action_reg=0.0,
+    )
     loss, logs = trainer.stage_loss("policy", starts.frames, starts.states, N_OBS)
     out = trainer.rollout(starts.frames, starts.states, N_OBS)
     assert torch.allclose(loss, -world.soft_catch_log_score(out["states"]).mean())
     assert logs["catch_value"] == pytest.approx(world.soft_catch_score(out["states"]).mean().item())
     with pytest.raises(ValueError, match="soft_catch_log_fn"):
-        PolicyTrainer(policy, PhysicsSimulator(world), hold, 8, scorer="soft_catch",
-                      soft_catch_fn=world.soft_catch_score, objective="mean_log_prob")
+        PolicyTrainer(
+            policy,
+            PhysicsSimulator(world),
+            hold,
+            8,
+            scorer="soft_catch",
+            soft_catch_fn=world.soft_catch_score,
+            objective="mean_log_prob",
+        )
 
 
 def test_frame_skip_gives_the_head_the_frame_features_and_is_a_checked_setting():

@@ -24,6 +24,7 @@ from nfwm.worlds import make_world
 
 # ---- end to end, and resume -------------------------------------------------------------------
 
+
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
     monkeypatch.setenv("NFWM_CACHE", str(tmp_path / "cache"))
@@ -35,8 +36,9 @@ def finished_runs(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setenv("NFWM_CACHE", str(root / "cache"))
     try:
-        out = {m: (root / m, catching.run(tiny_config(m), root / m, progress=False))
-               for m in ("neural_field", "physics")}
+        out = {
+            m: (root / m, catching.run(tiny_config(m), root / m, progress=False)) for m in ("neural_field", "physics")
+        }
         # The paper's physics baseline: a catch predictor trained on real frames scores the episodes.
         cfg = tiny_config("physics", ['extra.physics_scorer="catch_predictor"'])
         out["physics_cp"] = (root / "physics_cp", catching.run(cfg, root / "physics_cp", progress=False))
@@ -113,8 +115,13 @@ def test_killed_after_stage_one_resumes_at_stage_two(tmp_path, cache, monkeypatc
 
     fitted = []
     real_fit = stages.fit
-    monkeypatch.setattr(stages, "fit", lambda model, scfg, stage_dir, *a, **k: fitted.append(Path(stage_dir).name)
-                        or real_fit(model, scfg, stage_dir, *a, **k))
+    monkeypatch.setattr(
+        stages,
+        "fit",
+        lambda model, scfg, stage_dir, *a, **k: (
+            fitted.append(Path(stage_dir).name) or real_fit(model, scfg, stage_dir, *a, **k)
+        ),
+    )
     catching.run(cfg, run_dir, progress=False)
     assert fitted == ["catch_predictor", "policy"]  # stage 1 was not trained again
     assert (wm / "checkpoint.pt").read_bytes() == wm_bytes and (wm / "metrics.jsonl").read_text() == wm_lines
@@ -130,8 +137,10 @@ def test_each_stage_trains_with_its_own_gradient_clip(finished_runs):
     import tomllib
 
     run_dir, _ = finished_runs["neural_field"]
-    clip = {stage: tomllib.loads((run_dir / stage / "config.toml").read_text())["train"]["grad_clip"]
-            for stage in ("world_model", "catch_predictor", "policy")}
+    clip = {
+        stage: tomllib.loads((run_dir / stage / "config.toml").read_text())["train"]["grad_clip"]
+        for stage in ("world_model", "catch_predictor", "policy")
+    }
     assert clip == {"world_model": 0.02, "catch_predictor": 1.0, "policy": 1.0}
     cfg = tiny_config("neural_field", ["extra.catch_predictor.grad_clip=0.5", "extra.policy.grad_clip=0"])
     s = catching.settings(cfg)
@@ -153,8 +162,12 @@ def test_every_run_records_the_standing_diagnostics(finished_runs, key):
         assert d["ball_probe"] is None
     else:
         probe = d["ball_probe"]
-        assert set(probe) >= {"final_prob_with_ball", "final_prob_without_ball",
-                              "value_with_ball", "value_without_ball"}
+        assert set(probe) >= {
+            "final_prob_with_ball",
+            "final_prob_without_ball",
+            "value_with_ball",
+            "value_without_ball",
+        }
     if key == "neural_field":
         wm = d["world_model_error"]
         assert wm["policy_episodes_blind_mse"] > 0 and wm["babbling_blind_mse"] > 0
@@ -163,14 +176,16 @@ def test_every_run_records_the_standing_diagnostics(finished_runs, key):
 
 
 def test_settings_can_be_chosen_on_validation_episodes(tmp_path, cache):
-    cfg = tiny_config("physics", [f"extra.eval_episodes_seed={catching.VALIDATION_EPISODES_SEED}",
-                                  "extra.policy.steps=1"])
+    cfg = tiny_config(
+        "physics", [f"extra.eval_episodes_seed={catching.VALIDATION_EPISODES_SEED}", "extra.policy.steps=1"]
+    )
     out = catching.run(cfg, tmp_path / "val", progress=False)
     assert out["eval_episodes_seed"] == catching.VALIDATION_EPISODES_SEED != EVAL_EPISODES_SEED
     with np.load(tmp_path / "val" / "rollouts.npz") as z:
         world = make_world("arm", **WORLD)
-        assert np.array_equal(z["eval_start_states"],
-                              catching.evaluation_starts(world, 6, catching.VALIDATION_EPISODES_SEED).numpy())
+        assert np.array_equal(
+            z["eval_start_states"], catching.evaluation_starts(world, 6, catching.VALIDATION_EPISODES_SEED).numpy()
+        )
 
 
 def test_restarts_keep_the_policy_with_the_best_imagined_value(tmp_path, cache):
@@ -209,16 +224,24 @@ def test_a_catch_predictor_under_min_auc_is_trained_again_and_the_best_kept(tmp_
         return {**out, "final_auc": next(scripted, 0.9)}
 
     monkeypatch.setattr(predictor_stage, "catch_accuracy", fake)
-    cfg = tiny_config("physics_predictor", ["extra.catch_predictor.retries=3", "extra.catch_predictor.min_auc=0.75",
-                                            "extra.catch_predictor.max_probe_ratio=1e9",
-                                            "extra.catch_predictor.steps=1"])
+    cfg = tiny_config(
+        "physics_predictor",
+        [
+            "extra.catch_predictor.retries=3",
+            "extra.catch_predictor.min_auc=0.75",
+            "extra.catch_predictor.max_probe_ratio=1e9",
+            "extra.catch_predictor.steps=1",
+        ],
+    )
     out = catching.run(cfg, tmp_path / "run", progress=False)
     cp = out["catch_predictor"]
     assert [a["dir"] for a in cp["attempts"]] == ["catch_predictor", "catch_predictor_retry1", "catch_predictor_retry2"]
     assert cp["chosen_attempt"] == 2 and cp["test"]["final_auc"] == 0.9
     assert not (tmp_path / "run" / "catch_predictor_retry3").exists()
-    weights = [checkpoint.read(tmp_path / "run" / a["dir"] / "checkpoint.pt")["model_state"]["head.weight"]
-               for a in cp["attempts"]]
+    weights = [
+        checkpoint.read(tmp_path / "run" / a["dir"] / "checkpoint.pt")["model_state"]["head.weight"]
+        for a in cp["attempts"]
+    ]
     assert not torch.equal(weights[0], weights[1])  # another initialisation each time
 
 
@@ -232,8 +255,14 @@ def test_a_catch_predictor_that_scores_the_motion_not_the_ball_is_trained_again(
         return {**real(*args, **kwargs), "final_prob_ratio": next(ratios, 0.01)}
 
     monkeypatch.setattr(diagnostics, "ball_probe", fake)
-    cfg = tiny_config("physics_predictor", ["extra.catch_predictor.retries=2", "extra.catch_predictor.min_auc=0",
-                                            "extra.catch_predictor.max_probe_ratio=0.1",
-                                            "extra.catch_predictor.steps=1"])
+    cfg = tiny_config(
+        "physics_predictor",
+        [
+            "extra.catch_predictor.retries=2",
+            "extra.catch_predictor.min_auc=0",
+            "extra.catch_predictor.max_probe_ratio=0.1",
+            "extra.catch_predictor.steps=1",
+        ],
+    )
     cp = catching.run(cfg, tmp_path / "run", progress=False)["catch_predictor"]
     assert [a["probe_ratio"] for a in cp["attempts"]] == [1.0, 0.01] and cp["chosen_attempt"] == 1

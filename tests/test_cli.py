@@ -9,16 +9,33 @@ import pytest
 
 from nfwm.cli import main
 
-TINY_PREDICTION = ["--set", "train.steps=6", "--set", "data.n_train=8", "--set", "data.n_test=4",
-                   "--set", "data.seq_len=10", "--set", "train.batch_size=4", "--set", "train.checkpoint_every=3",
-                   "--set", "train.horizon_ramp_steps=0", "--set", "train.warmup_steps=0", "--no-progress"]
+TINY_PREDICTION = [
+    "--set",
+    "train.steps=6",
+    "--set",
+    "data.n_train=8",
+    "--set",
+    "data.n_test=4",
+    "--set",
+    "data.seq_len=10",
+    "--set",
+    "train.batch_size=4",
+    "--set",
+    "train.checkpoint_every=3",
+    "--set",
+    "train.horizon_ramp_steps=0",
+    "--set",
+    "train.warmup_steps=0",
+    "--no-progress",
+]
 
 
 def nfwm(*args, env=None, timeout=600):
     """Run the real command line in a subprocess: exit code, stdout, stderr."""
     env = {**os.environ, "NFWM_CACHE": env or os.environ.get("NFWM_CACHE", ""), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "nfwm", *args], capture_output=True, text=True, env=env,
-                          timeout=timeout)
+    proc = subprocess.run(
+        [sys.executable, "-m", "nfwm", *args], capture_output=True, text=True, env=env, timeout=timeout
+    )
     return proc.returncode, proc.stdout, proc.stderr
 
 
@@ -53,8 +70,21 @@ def test_models_prints_every_model(capsys):
 
 def test_train_prediction_tiny(tmp_path):
     runs = tmp_path / "runs"
-    code, out, err = nfwm("train", "--experiment", "prediction", "--world", "ballistic", "--model", "neural_field",
-                          "--seed", "0", "--runs", str(runs), *TINY_PREDICTION, env=str(tmp_path / "cache"))
+    code, out, err = nfwm(
+        "train",
+        "--experiment",
+        "prediction",
+        "--world",
+        "ballistic",
+        "--model",
+        "neural_field",
+        "--seed",
+        "0",
+        "--runs",
+        str(runs),
+        *TINY_PREDICTION,
+        env=str(tmp_path / "cache"),
+    )
     assert code == 0, err
     run = runs / "prediction" / "ballistic" / "neural_field" / "seed0"
     metrics = json.loads((run / "metrics.json").read_text())
@@ -64,8 +94,21 @@ def test_train_prediction_tiny(tmp_path):
     assert "[train]" in out, "the resolved config is printed at the start"
     # A second call finds the run finished and does not train again.
     mtime = (run / "metrics.json").stat().st_mtime_ns
-    code, out, err = nfwm("train", "--experiment", "prediction", "--world", "ballistic", "--model", "neural_field",
-                          "--seed", "0", "--runs", str(runs), *TINY_PREDICTION, env=str(tmp_path / "cache"))
+    code, out, err = nfwm(
+        "train",
+        "--experiment",
+        "prediction",
+        "--world",
+        "ballistic",
+        "--model",
+        "neural_field",
+        "--seed",
+        "0",
+        "--runs",
+        str(runs),
+        *TINY_PREDICTION,
+        env=str(tmp_path / "cache"),
+    )
     assert code == 0 and (run / "metrics.json").stat().st_mtime_ns == mtime
 
 
@@ -73,8 +116,20 @@ def test_train_prediction_tiny(tmp_path):
 def test_train_prediction_tiny_baselines(tmp_path, model):
     """The paper's VAE-LSTM (latent LSTM stage), its pixel-loss variant and the ConvLSTM, tiny, through the CLI."""
     runs = tmp_path / "runs"
-    code, out, err = nfwm("train", "--experiment", "prediction", "--world", "ballistic", "--model", model,
-                          "--seed", "0", "--runs", str(runs), *TINY_PREDICTION)
+    code, out, err = nfwm(
+        "train",
+        "--experiment",
+        "prediction",
+        "--world",
+        "ballistic",
+        "--model",
+        model,
+        "--seed",
+        "0",
+        "--runs",
+        str(runs),
+        *TINY_PREDICTION,
+    )
     assert code == 0, err
     run = runs / "prediction" / "ballistic" / model / "seed0"
     metrics = json.loads((run / "metrics.json").read_text())
@@ -82,8 +137,12 @@ def test_train_prediction_tiny_baselines(tmp_path, model):
     assert f'name = "{model}"' in (run / "config.toml").read_text()
     if model.startswith("vae_lstm"):
         assert set(metrics["train"]["stages"]) == {"vae", "lstm"}
-        logged = {k for line in (run / "world_model" / "metrics.jsonl").read_text().splitlines()
-                  for k in json.loads(line) if json.loads(line)["stage"] == "lstm"}
+        logged = {
+            k
+            for line in (run / "world_model" / "metrics.jsonl").read_text().splitlines()
+            for k in json.loads(line)
+            if json.loads(line)["stage"] == "lstm"
+        }
         assert ("latent_mse" in logged) == (model == "vae_lstm") and ("blind_mse" in logged) == (model != "vae_lstm")
         rec = metrics["vae_reconstruction"]
         assert rec["ratio"] == pytest.approx(rec["mse"] / rec["empty_frame_mse"]) and rec["empty_frame_mse"] > 0
@@ -104,22 +163,37 @@ def test_train_catching_tiny_baselines(tmp_path, model):
     path = tmp_path / "tiny.toml"
     path.write_text(tomli_w.dumps(preset))
     runs = tmp_path / "runs"
-    code, out, err = nfwm("train", "--experiment", "catching", "--model", model, "--preset", str(path),
-                          "--runs", str(runs), "--no-progress")
+    code, out, err = nfwm(
+        "train",
+        "--experiment",
+        "catching",
+        "--model",
+        model,
+        "--preset",
+        str(path),
+        "--runs",
+        str(runs),
+        "--no-progress",
+    )
     assert code == 0, err
     metrics = json.loads((runs / "catching" / "arm" / model / "seed0" / "metrics.json").read_text())
     assert metrics["model"] == model and 0.0 <= metrics["catch_rate"] <= 1.0 and metrics["n_episodes"] == 6
-    assert metrics["world_model"]["test_blind_mse"] > 0 and metrics["catch_predictor"]["reads"] == \
-        "world-model reconstructions"
+    assert (
+        metrics["world_model"]["test_blind_mse"] > 0
+        and metrics["catch_predictor"]["reads"] == "world-model reconstructions"
+    )
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--set", "train.lrr=1"], "train.lrr"),
-    (["--set", "train.lr=fast"], "train.lr"),
-    (["--set", "train.steps=-5"], "train.steps"),
-    (["--set", "data.n_observed=80"], "n_observed"),
-    (["--preset", "nonexistent"], "nonexistent"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--set", "train.lrr=1"], "train.lrr"),
+        (["--set", "train.lr=fast"], "train.lr"),
+        (["--set", "train.steps=-5"], "train.steps"),
+        (["--set", "data.n_observed=80"], "n_observed"),
+        (["--preset", "nonexistent"], "nonexistent"),
+    ],
+)
 def test_train_bad_config_is_one_line_exit_2_nothing_written(tmp_path, args, needle):
     runs = tmp_path / "runs"
     code, out, err = nfwm("train", "--runs", str(runs), *args)

@@ -18,8 +18,9 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
 REPO = Path(__file__).resolve().parents[1]
-COMBOS = [("prediction", w, m) for w in ("ballistic", "puck") for m in ("neural_field", "vae_lstm", "conv_lstm")] + \
-         [("catching", "arm", m) for m in ("neural_field", "vae_lstm")]
+COMBOS = [("prediction", w, m) for w in ("ballistic", "puck") for m in ("neural_field", "vae_lstm", "conv_lstm")] + [
+    ("catching", "arm", m) for m in ("neural_field", "vae_lstm")
+]
 
 
 def quick(*overrides, world="ballistic", model="neural_field"):
@@ -36,6 +37,7 @@ def one_line_error(fn, *args, **kwargs) -> str:
 
 # ---------------------------------------------------------------------------
 # Unknown keys, wrong types, out-of-range values.
+
 
 def test_unknown_override_key_names_the_key_and_the_allowed_ones():
     msg = one_line_error(quick, "train.lrr=1e-3")
@@ -55,20 +57,24 @@ def test_unknown_key_in_a_preset_file_names_the_table(tmp_path):
     assert "'predictoin'" in msg and "prediction" in msg and "catching" in msg
     path.write_text("[prediction.ballistic.neural_field.oops]\nx = 1\n")
     assert "'prediction.ballistic.neural_field.oops'" in one_line_error(
-        C.resolve, path, "prediction", "ballistic", "neural_field")
+        C.resolve, path, "prediction", "ballistic", "neural_field"
+    )
 
 
-@pytest.mark.parametrize("override, expected", [
-    ("train.lr=abc", "train.lr must be a number, got str 'abc'"),
-    ('train.lr="0.1"', "train.lr must be a number, got str '0.1'"),
-    ("train.steps=1.5", "train.steps must be an integer, got float 1.5"),
-    ("train.steps=true", "train.steps must be an integer, got bool True"),
-    ("train.lr_schedule=linear", "train.lr_schedule must be one of 'constant', 'cosine'"),
-    ("train.device=tpu", "train.device must be one of 'auto', 'cpu', 'cuda'"),
-    ("train.precision=half", "train.precision must be one of 'auto', 'float32', 'bfloat16'"),
-    ("data.world=3", "data.world must be a table, got int 3"),
-    ("extra=3", "extra must be a table"),
-])
+@pytest.mark.parametrize(
+    "override, expected",
+    [
+        ("train.lr=abc", "train.lr must be a number, got str 'abc'"),
+        ('train.lr="0.1"', "train.lr must be a number, got str '0.1'"),
+        ("train.steps=1.5", "train.steps must be an integer, got float 1.5"),
+        ("train.steps=true", "train.steps must be an integer, got bool True"),
+        ("train.lr_schedule=linear", "train.lr_schedule must be one of 'constant', 'cosine'"),
+        ("train.device=tpu", "train.device must be one of 'auto', 'cpu', 'cuda'"),
+        ("train.precision=half", "train.precision must be one of 'auto', 'float32', 'bfloat16'"),
+        ("data.world=3", "data.world must be a table, got int 3"),
+        ("extra=3", "extra must be a table"),
+    ],
+)
 def test_wrong_type_names_the_key_and_the_expected_type(override, expected):
     assert expected in one_line_error(quick, override)
 
@@ -80,22 +86,25 @@ def test_wrong_type_in_a_preset_file(tmp_path):
     assert "[prediction]" in msg and "train.steps must be an integer" in msg
 
 
-@pytest.mark.parametrize("override, key", [
-    ("data.n_train=-1", "data.n_train=-1"),
-    ("data.n_test=0", "data.n_test=0"),
-    ("data.n_observed=50", "data.n_observed=50"),
-    ("data.n_observed=0", "data.n_observed=0"),
-    ("train.steps=0", "train.steps=0"),
-    ("train.lr=0", "train.lr=0.0"),
-    ("train.lr=-1e-3", "train.lr=-0.001"),
-    ("train.lr=inf", "train.lr=inf"),
-    ("train.batch_size=100000", "train.batch_size=100000"),
-    ("train.grad_clip=-1", "train.grad_clip=-1.0"),
-    ("train.warmup_steps=100000", "train.warmup_steps=100000"),
-    ("train.horizon_start=48", "train.horizon_start=48"),
-    ("train.log_every=0", "train.log_every=0"),
-    ("train.threads=-2", "train.threads=-2"),
-])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("data.n_train=-1", "data.n_train=-1"),
+        ("data.n_test=0", "data.n_test=0"),
+        ("data.n_observed=50", "data.n_observed=50"),
+        ("data.n_observed=0", "data.n_observed=0"),
+        ("train.steps=0", "train.steps=0"),
+        ("train.lr=0", "train.lr=0.0"),
+        ("train.lr=-1e-3", "train.lr=-0.001"),
+        ("train.lr=inf", "train.lr=inf"),
+        ("train.batch_size=100000", "train.batch_size=100000"),
+        ("train.grad_clip=-1", "train.grad_clip=-1.0"),
+        ("train.warmup_steps=100000", "train.warmup_steps=100000"),
+        ("train.horizon_start=48", "train.horizon_start=48"),
+        ("train.log_every=0", "train.log_every=0"),
+        ("train.threads=-2", "train.threads=-2"),
+    ],
+)
 def test_out_of_range_values_are_refused(override, key):
     msg = one_line_error(quick, override)
     assert msg.startswith(key) and "out of range" in msg
@@ -113,16 +122,20 @@ def test_arguments_are_checked():
 # ---------------------------------------------------------------------------
 # Overrides and layering.
 
-@pytest.mark.parametrize("text, value", [
-    ("train.lr=1e-3", {"train": {"lr": 1e-3}}),
-    ('train.lr_schedule="cosine"', {"train": {"lr_schedule": "cosine"}}),
-    ("train.device=cuda", {"train": {"device": "cuda"}}),
-    ("model.kwargs.channels=8", {"model": {"kwargs": {"channels": 8}}}),
-    ("extra.flag=true", {"extra": {"flag": True}}),
-    ("extra.sizes=[1, 2, 3]", {"extra": {"sizes": [1, 2, 3]}}),
-    ("data.world={gravity_px_per_step2 = 0.1}", {"data": {"world": {"gravity_px_per_step2": 0.1}}}),
-    (" train.steps = 7 ", {"train": {"steps": 7}}),
-])
+
+@pytest.mark.parametrize(
+    "text, value",
+    [
+        ("train.lr=1e-3", {"train": {"lr": 1e-3}}),
+        ('train.lr_schedule="cosine"', {"train": {"lr_schedule": "cosine"}}),
+        ("train.device=cuda", {"train": {"device": "cuda"}}),
+        ("model.kwargs.channels=8", {"model": {"kwargs": {"channels": 8}}}),
+        ("extra.flag=true", {"extra": {"flag": True}}),
+        ("extra.sizes=[1, 2, 3]", {"extra": {"sizes": [1, 2, 3]}}),
+        ("data.world={gravity_px_per_step2 = 0.1}", {"data": {"world": {"gravity_px_per_step2": 0.1}}}),
+        (" train.steps = 7 ", {"train": {"steps": 7}}),
+    ],
+)
 def test_override_values_parse_as_toml_literals(text, value):
     assert C.parse_override(text) == value
 
@@ -142,17 +155,19 @@ def test_overrides_apply_and_nest():
 
 
 def test_layering_order():
-    preset = {"prediction": {
-        "train": {"lr": 0.1, "steps": 11, "batch_size": 2},
-        "data": {"world": {"g": 1, "h": 1}},
-        "ballistic": {
-            "train": {"lr": 0.2, "steps": 22},
-            "data": {"world": {"g": 2}},
-            "vae_lstm": {"train": {"lr": 0.4}, "model": {"kwargs": {"latent": 16}}},
-        },
-        "vae_lstm": {"train": {"lr": 0.3, "warmup_steps": 3}, "model": {"kwargs": {"latent": 8, "hidden": 64}}},
-        "puck": {"train": {"lr": 9.0, "batch_size": 9}},
-    }}
+    preset = {
+        "prediction": {
+            "train": {"lr": 0.1, "steps": 11, "batch_size": 2},
+            "data": {"world": {"g": 1, "h": 1}},
+            "ballistic": {
+                "train": {"lr": 0.2, "steps": 22},
+                "data": {"world": {"g": 2}},
+                "vae_lstm": {"train": {"lr": 0.4}, "model": {"kwargs": {"latent": 16}}},
+            },
+            "vae_lstm": {"train": {"lr": 0.3, "warmup_steps": 3}, "model": {"kwargs": {"latent": 8, "hidden": 64}}},
+            "puck": {"train": {"lr": 9.0, "batch_size": 9}},
+        }
+    }
     cfg = C.resolve(preset, "prediction", "ballistic", "vae_lstm", seed=4)
     assert cfg.train.lr == 0.4  # [prediction.ballistic.vae_lstm] beats every other table
     assert cfg.train.warmup_steps == 3  # [prediction.vae_lstm] beats [prediction.ballistic]
@@ -170,6 +185,7 @@ def test_layering_order():
 # ---------------------------------------------------------------------------
 # TOML, hashing, files.
 
+
 @pytest.mark.parametrize("experiment, world, model", COMBOS)
 def test_toml_round_trip_of_every_shipped_combination(experiment, world, model):
     for preset in ("quick", "paper"):
@@ -178,10 +194,15 @@ def test_toml_round_trip_of_every_shipped_combination(experiment, world, model):
 
 
 keys = st.text(st.characters(codec="utf-8", exclude_categories=("Cs",)), min_size=1, max_size=8)
-scalars = st.one_of(st.booleans(), st.integers(-2**63, 2**63 - 1), st.floats(allow_nan=False),
-                    st.text(st.characters(codec="utf-8", exclude_categories=("Cs",)), max_size=12))
-values = st.recursive(scalars, lambda inner: st.lists(inner, max_size=3) | st.dictionaries(keys, inner, max_size=3),
-                      max_leaves=8)
+scalars = st.one_of(
+    st.booleans(),
+    st.integers(-(2**63), 2**63 - 1),
+    st.floats(allow_nan=False),
+    st.text(st.characters(codec="utf-8", exclude_categories=("Cs",)), max_size=12),
+)
+values = st.recursive(
+    scalars, lambda inner: st.lists(inner, max_size=3) | st.dictionaries(keys, inner, max_size=3), max_leaves=8
+)
 
 
 @settings(max_examples=60, deadline=None)
@@ -199,8 +220,13 @@ def test_to_toml_writes_special_floats_and_refuses_none():
 
 def test_config_hash_covers_what_determines_the_weights():
     base = C.config_hash(quick())
-    for same in ("train.device=cpu", "train.threads=3", "train.log_every=1", "train.eval_every=7",
-                 "train.checkpoint_every=3"):
+    for same in (
+        "train.device=cpu",
+        "train.threads=3",
+        "train.log_every=1",
+        "train.eval_every=7",
+        "train.checkpoint_every=3",
+    ):
         assert C.config_hash(quick(same)) == base, same
     assert C.config_hash(C.resolve("configs/quick.toml", "prediction", "ballistic", "neural_field")) == base
     for other in ("train.lr=2e-3", "data.n_train=100", "model.kwargs.channels=8", "extra.x=1", "train.steps=700"):
@@ -223,6 +249,7 @@ def test_from_dict_rejects_unknown_top_level_keys():
 
 # ---------------------------------------------------------------------------
 # The shipped presets.
+
 
 def test_missing_preset_lists_the_shipped_ones(tmp_path):
     assert C.shipped_presets() == ["paper", "quick"]

@@ -55,8 +55,9 @@ def test_write_figures_writes_all_from_a_complete_runs_dir(runs, tmp_path):
 
 
 def test_common_steps_and_references():
-    steps, vals = figures.curves_on_common_steps([(np.array([1, 2, 3]), np.array([1.0, 2.0, 3.0])),
-                                                  (np.array([2, 3]), np.array([20.0, 30.0]))])
+    steps, vals = figures.curves_on_common_steps(
+        [(np.array([1, 2, 3]), np.array([1.0, 2.0, 3.0])), (np.array([2, 3]), np.array([20.0, 30.0]))]
+    )
     assert steps.tolist() == [2, 3] and vals.tolist() == [[2.0, 3.0], [20.0, 30.0]]
     frames = np.zeros((1, 4, 2, 2))
     frames[0, 1:, 0, 0] = 1.0  # a pixel lit from step 1 on; n_observed = 2
@@ -89,10 +90,16 @@ SEQ_LEN = 6
 def trained_run(tmp_path_factory):
     """A run directory holding a neural field trained for 2 steps: config.toml and world_model/checkpoint.pt."""
     run = tmp_path_factory.mktemp("run")
-    cfg = from_dict({"experiment": "prediction", "world": "ballistic", "seed": 0,
-                     "model": {"name": "neural_field", "kwargs": {"channels": 4}},
-                     "data": {"n_train": 4, "n_test": 2, "seq_len": SEQ_LEN, "n_observed": 3},
-                     "train": {"steps": 2, "batch_size": 2, "device": "cpu", "checkpoint_every": 0, "log_every": 1}})
+    cfg = from_dict(
+        {
+            "experiment": "prediction",
+            "world": "ballistic",
+            "seed": 0,
+            "model": {"name": "neural_field", "kwargs": {"channels": 4}},
+            "data": {"n_train": 4, "n_test": 2, "seq_len": SEQ_LEN, "n_observed": 3},
+            "train": {"steps": 2, "batch_size": 2, "device": "cpu", "checkpoint_every": 0, "log_every": 1},
+        }
+    )
     world = make_world("ballistic")
     torch.manual_seed(0)
     model = build_model("neural_field", frame_shape=world.frame_shape, motor_dim=0, channels=4)
@@ -165,8 +172,15 @@ def test_regenerated_test_sequence_is_the_runs_own(tmp_path, monkeypatch):
     from nfwm.data import TEST_SEED, dataset
 
     monkeypatch.setenv("NFWM_CACHE", str(tmp_path))
-    cfg = from_dict({"experiment": "catching", "world": "arm", "model": {"name": "neural_field"},
-                     "data": {"n_train": 4, "n_test": 3, "seq_len": 5, "n_observed": 3}, "train": {"batch_size": 2}})
+    cfg = from_dict(
+        {
+            "experiment": "catching",
+            "world": "arm",
+            "model": {"name": "neural_field"},
+            "data": {"n_train": 4, "n_test": 3, "seq_len": 5, "n_observed": 3},
+            "train": {"batch_size": 2},
+        }
+    )
     frames, motors, n_obs = animate.test_sequence(cfg, 2)
     _, test = dataset("arm", 3, 5, TEST_SEED)  # what catching.run evaluates on
     assert torch.equal(frames[0], test.frames[2]) and torch.equal(motors[0], test.motors[2]) and n_obs == 3

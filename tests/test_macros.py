@@ -99,9 +99,11 @@ def test_missing_values_are_visible_gaps_never_numbers():
     parsed = macros.parse_macros(text)
     assert list(parsed) == list(MACRO_SPECS)
     gaps = ["puckTestU", "dpmcNFCatchMedian", "numSeeds"]
-    assert [n for n, v in parsed.items() if v == MISSING] == macros.missing_macros(text) == [
-        n for n in MACRO_SPECS if n in gaps
-    ]
+    assert (
+        [n for n, v in parsed.items() if v == MISSING]
+        == macros.missing_macros(text)
+        == [n for n in MACRO_SPECS if n in gaps]
+    )
     lines = text.splitlines()
     assert lines[:2] == ["% nfwm quick preset", "% second line"]
     assert lines[2] == "% MISSING: " + ", ".join(n for n in MACRO_SPECS if n in gaps)

@@ -63,8 +63,9 @@ def test_centroids_batched_and_torch_match_numpy():
     np.testing.assert_allclose(metrics.centroids(torch.from_numpy(frames)), c)
     # one frame by hand
     w = frames[1, 2]
-    np.testing.assert_allclose(c[1, 2], [(w.sum(0) * np.arange(7)).sum() / w.sum(),
-                                         (w.sum(1) * np.arange(9)).sum() / w.sum()])
+    np.testing.assert_allclose(
+        c[1, 2], [(w.sum(0) * np.arange(7)).sum() / w.sum(), (w.sum(1) * np.arange(9)).sum() / w.sum()]
+    )
 
 
 @settings(max_examples=25, deadline=None)

@@ -47,6 +47,7 @@ def reference_conv(x, weight):
 
 # ---- the neural field's equation -------------------------------------------------------
 
+
 def test_field_update_matches_hand_computed_case():
     field = NeuralField(frame_shape=(1, 3, 3), channels=1, kernel_size=3, input_kernel_size=1, dt_over_tau=0.5)
     with torch.no_grad():
@@ -63,9 +64,13 @@ def test_field_update_matches_hand_computed_case():
     frame[0, 0, 2, 2] = 1.0
     h1, pred = field.step(h0, frame, None)
     # h1 = h0 + 0.5 (-h0 + K * ReLU(h0) + W_in * I), by hand:
-    expected = torch.tensor([[-0.5, 0.0, 0.0],
-                             [0.5, 0.75, 0.0],   # [1, 0]: 0.5 * 1.0 * relu(h0)[1, 1]; [1, 1]: 1 + 0.5 (0.5 - 1)
-                             [0.0, 0.0, 1.0]])   # [2, 2]: 0.5 * 2.0 * I[2, 2]
+    expected = torch.tensor(
+        [
+            [-0.5, 0.0, 0.0],
+            [0.5, 0.75, 0.0],  # [1, 0]: 0.5 * 1.0 * relu(h0)[1, 1]; [1, 1]: 1 + 0.5 (0.5 - 1)
+            [0.0, 0.0, 1.0],
+        ]
+    )  # [2, 2]: 0.5 * 2.0 * I[2, 2]
     assert torch.allclose(h1[0, 0], expected, atol=1e-6)
     assert torch.allclose(pred[0, 0], 3.0 * expected + 0.1, atol=1e-6)
 
@@ -150,6 +155,7 @@ def test_fresh_field_activity_stays_bounded_over_a_40_step_blind_rollout(setting
 
 # ---- VAE-LSTM stages ---------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("name", ["vae_lstm", "vae_lstm_pixel"])
 @pytest.mark.parametrize("setting", [BALLISTIC, ARM], ids=["ballistic", "arm"])
 def test_lstm_stage_leaves_the_vae_bit_identical(setting, name):
@@ -222,6 +228,7 @@ def test_stages_and_stage_parameters_partition_the_vae_lstm():
 
 
 # ---- the shared interface ------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("name", sorted(MODELS))
 @pytest.mark.parametrize("setting", [BALLISTIC, ARM], ids=["ballistic", "arm"])
@@ -370,8 +377,9 @@ def test_bad_inputs_raise_value_error_naming_the_shape(name):
 
 
 def test_identity_init_holds_activity_in_place():
-    field = NeuralField(frame_shape=(1, 16, 16), channels=4, kernel_init="identity", init_noise=0.0, init_gain=0.99,
-                        dt_over_tau=1.0)
+    field = NeuralField(
+        frame_shape=(1, 16, 16), channels=4, kernel_init="identity", init_noise=0.0, init_gain=0.99, dt_over_tau=1.0
+    )
     h = torch.rand(1, 4, 16, 16)
     h1, _ = field.step(h, None, None)
     assert torch.allclose(h1, 0.99 * h, atol=1e-5)  # dt/tau = 1: h1 = K * ReLU(h) = 0.99 h

@@ -143,6 +143,7 @@ LOCKS = {".train.lock", ".lock", ".sweep.lock"}
 # ---------------------------------------------------------------------------
 # Running the command line.
 
+
 @pytest.fixture(scope="module")
 def preset(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("preset") / "tiny.toml"
@@ -151,22 +152,57 @@ def preset(tmp_path_factory) -> Path:
 
 
 def child_env(cache: Path) -> dict:
-    return {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NFWM_CACHE": str(cache),
-            "PYTHONUNBUFFERED": "1"}
+    return {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+        "NFWM_CACHE": str(cache),
+        "PYTHONUNBUFFERED": "1",
+    }
 
 
-def train_argv(preset: Path, runs: Path, experiment: str = "prediction", model: str = "neural_field",
-               seed: int = 0, sets=()) -> list[str]:
-    argv = [sys.executable, "-m", "nfwm", "train", "--experiment", experiment, "--model", model,
-            "--seed", str(seed), "--preset", str(preset), "--runs", str(runs), "--no-progress"]
+def train_argv(
+    preset: Path, runs: Path, experiment: str = "prediction", model: str = "neural_field", seed: int = 0, sets=()
+) -> list[str]:
+    argv = [
+        sys.executable,
+        "-m",
+        "nfwm",
+        "train",
+        "--experiment",
+        experiment,
+        "--model",
+        model,
+        "--seed",
+        str(seed),
+        "--preset",
+        str(preset),
+        "--runs",
+        str(runs),
+        "--no-progress",
+    ]
     for text in sets:
         argv += ["--set", text]
     return argv
 
 
 def reproduce_argv(preset: Path, runs: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "nfwm", "reproduce", "--preset", str(preset), "--runs", str(runs),
-            "--no-progress", "--set", "train.threads=1", "--jobs", "1", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "nfwm",
+        "reproduce",
+        "--preset",
+        str(preset),
+        "--runs",
+        str(runs),
+        "--no-progress",
+        "--set",
+        "train.threads=1",
+        "--jobs",
+        "1",
+        *extra,
+    ]
 
 
 _STARTED: list[subprocess.Popen] = []
@@ -191,8 +227,9 @@ class Child:
         self.out_path, self.err_path = logs / f"{name}.out", logs / f"{name}.err"
         self.t0 = time.time()
         with open(self.out_path, "wb") as out, open(self.err_path, "wb") as err:
-            self.proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=err,
-                                         start_new_session=True)
+            self.proc = subprocess.Popen(
+                argv, env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=err, start_new_session=True
+            )
         _STARTED.append(self.proc)
 
     def alive(self) -> bool:
@@ -241,7 +278,7 @@ class Child:
         return self.err_path.read_text(errors="replace")
 
     def tail(self) -> str:
-        return (self.out_path.read_text(errors="replace")[-1500:] + "\n--- stderr ---\n" + self.stderr()[-3000:])
+        return self.out_path.read_text(errors="replace")[-1500:] + "\n--- stderr ---\n" + self.stderr()[-3000:]
 
 
 def run_to_end(argv: list[str], env: dict, logs: Path, name: str, timeout: float = 400.0) -> Child:
@@ -259,6 +296,7 @@ def logged_step(path: Path, since: float = 0.0) -> int:
 
 # ---------------------------------------------------------------------------
 # Checking what is on disk.
+
 
 def check_file(path: Path, reference: bytes | None = None) -> None:
     """Raise AssertionError unless `path` is a complete file of its kind."""
@@ -349,8 +387,10 @@ def results_of(run_dir: Path, stages=("world_model",)) -> dict:
     for stage in stages:
         payload = checkpoint.read(run_dir / stage / checkpoint.FILENAME)
         out["stages"][stage] = {
-            "model_state": payload["model_state"], "optimizer_state": payload["optimizer_state"],
-            "step": payload["step"], "complete": payload["complete"],
+            "model_state": payload["model_state"],
+            "optimizer_state": payload["optimizer_state"],
+            "step": payload["step"],
+            "complete": payload["complete"],
             "curve": canonical(strip(read_jsonl(run_dir / stage / "metrics.jsonl"))),
         }
     return out
@@ -408,6 +448,7 @@ def reference(preset, tmp_path_factory) -> dict:
 # ---------------------------------------------------------------------------
 # SIGKILL at random points of `nfwm train`, resuming each time.
 
+
 def kill_and_resume(argv, env, logs, plan, curve_of, check_roots) -> list[dict]:
     """Run `argv` once per entry of plan, SIGKILLing it at that point; returns what each kill saw.
 
@@ -432,10 +473,19 @@ def kill_and_resume(argv, env, logs, plan, curve_of, check_roots) -> list[dict]:
         logged = {s: logged_step(curve_of(s), child.t0) for s in ("world_model", *CATCHING_STAGES)}
         killed = child.kill()
         stats = check_whole(*check_roots)
-        seen.append({"plan": [kind, arg], "killed": killed, **stats,
-                     "logged_before_kill": {s: n for s, n in logged.items() if n},
-                     "checkpoints": {s: checkpoint_step(curve_of(s).parent / checkpoint.FILENAME)
-                                     for s in ("world_model", *CATCHING_STAGES) if curve_of(s).parent.exists()}})
+        seen.append(
+            {
+                "plan": [kind, arg],
+                "killed": killed,
+                **stats,
+                "logged_before_kill": {s: n for s, n in logged.items() if n},
+                "checkpoints": {
+                    s: checkpoint_step(curve_of(s).parent / checkpoint.FILENAME)
+                    for s in ("world_model", *CATCHING_STAGES)
+                    if curve_of(s).parent.exists()
+                },
+            }
+        )
     return seen
 
 
@@ -443,16 +493,22 @@ def kill_and_resume(argv, env, logs, plan, curve_of, check_roots) -> list[dict]:
 def test_sigkill_at_ten_random_points_then_resume_is_bit_identical(preset, reference, tmp_path, reliability):
     rng = random.Random(20261214)
     # One kill while the data is generated, one in each eighth of the 40 steps, one after the last step.
-    plan = ([("startup", round(rng.uniform(0.0, 0.2), 3))]
-            + [("step", ("world_model", rng.randint(5 * i + 1, 5 * i + 4))) for i in range(8)]
-            + [("end", ("world_model", STEPS, round(rng.uniform(0.0, 0.3), 3)))])
+    plan = (
+        [("startup", round(rng.uniform(0.0, 0.2), 3))]
+        + [("step", ("world_model", rng.randint(5 * i + 1, 5 * i + 4))) for i in range(8)]
+        + [("end", ("world_model", STEPS, round(rng.uniform(0.0, 0.3), 3)))]
+    )
     runs, cache = tmp_path / "runs", tmp_path / "cache"
     run = run_dir_of(runs)
     argv, env = train_argv(preset, runs), child_env(cache)
-    with reliability.record("fault", "SIGKILL of `nfwm train --experiment prediction` at 10 seeded random "
-                                     "points (data generation, each eighth of training, evaluation)") as r:
-        seen = kill_and_resume(argv, env, tmp_path / "logs", plan, lambda stage: run / stage / "metrics.jsonl",
-                               (runs, cache))
+    with reliability.record(
+        "fault",
+        "SIGKILL of `nfwm train --experiment prediction` at 10 seeded random "
+        "points (data generation, each eighth of training, evaluation)",
+    ) as r:
+        seen = kill_and_resume(
+            argv, env, tmp_path / "logs", plan, lambda stage: run / stage / "metrics.jsonl", (runs, cache)
+        )
         steps = [s["checkpoints"].get("world_model", 0) for s in seen]
         assert steps == sorted(steps), f"a kill lost a checkpoint: {steps}"
         assert sum(s["killed"] for s in seen) >= 9, seen  # at most the last one may find the run finished
@@ -460,13 +516,22 @@ def test_sigkill_at_ten_random_points_then_resume_is_bit_identical(preset, refer
         r.outcome = "every file whole after each kill"
         run_to_end(argv, env, tmp_path / "logs", "final")
         assert_same_results(results_of(run), reference["results"])
-        r.outcome = ("every file whole after each kill (checkpoint steps after the kills: "
-                     f"{', '.join(map(str, steps))}; {seen[-1]['temporaries']} hidden temporaries left); resumed to "
-                     "weights, Adam state, metrics.json, curve and rollouts bit-identical to an undisturbed run")
-        r.details = {"kills": [{"at": s["plan"],
-                                "logged_step_before_kill": s["logged_before_kill"].get("world_model", 0),
-                                "checkpoint_step_after_kill": s["checkpoints"].get("world_model", 0)} for s in seen],
-                     "hidden_temporaries_left": seen[-1]["temporaries"]}
+        r.outcome = (
+            "every file whole after each kill (checkpoint steps after the kills: "
+            f"{', '.join(map(str, steps))}; {seen[-1]['temporaries']} hidden temporaries left); resumed to "
+            "weights, Adam state, metrics.json, curve and rollouts bit-identical to an undisturbed run"
+        )
+        r.details = {
+            "kills": [
+                {
+                    "at": s["plan"],
+                    "logged_step_before_kill": s["logged_before_kill"].get("world_model", 0),
+                    "checkpoint_step_after_kill": s["checkpoints"].get("world_model", 0),
+                }
+                for s in seen
+            ],
+            "hidden_temporaries_left": seen[-1]["temporaries"],
+        }
 
 
 @pytest.mark.slow
@@ -478,38 +543,62 @@ def test_sigkill_in_every_catching_stage_then_resume_is_bit_identical(preset, tm
     argv_of = lambda runs: train_argv(preset, runs, experiment="catching")  # noqa: E731
     ref_runs, runs, cache = tmp_path / "ref" / "runs", tmp_path / "runs", tmp_path / "cache"
     stages = tuple(CATCHING_STAGES)
-    with reliability.record("fault", "SIGKILL of `nfwm train --experiment catching` in each of its three "
-                                     "stages and in deployment") as r:
+    with reliability.record(
+        "fault", "SIGKILL of `nfwm train --experiment catching` in each of its three stages and in deployment"
+    ) as r:
         run_to_end(argv_of(ref_runs), child_env(tmp_path / "ref" / "cache"), tmp_path / "logs", "reference")
         want = results_of(run_dir_of(ref_runs, "catching", "arm"), stages)
         run = run_dir_of(runs, "catching", "arm")
-        seen = kill_and_resume(argv_of(runs), child_env(cache), tmp_path / "logs", plan,
-                               lambda stage: run / stage / "metrics.jsonl", (runs, cache))
+        seen = kill_and_resume(
+            argv_of(runs),
+            child_env(cache),
+            tmp_path / "logs",
+            plan,
+            lambda stage: run / stage / "metrics.jsonl",
+            (runs, cache),
+        )
         r.trials = sum(s["killed"] for s in seen)
         assert r.trials >= len(plan) - 1, seen
         run_to_end(argv_of(runs), child_env(cache), tmp_path / "logs", "final")
         assert_same_results(results_of(run, stages), want)
-        at = ", ".join("deployment" if k["plan"][0] == "end" else
-                       f"{k['plan'][1][0]} step {k['logged_before_kill'].get(k['plan'][1][0], 0)}" for k in seen)
-        r.outcome = (f"every file whole after each kill (killed at: {at}); all three stages' weights and Adam "
-                     "state, metrics.json, curves and rollouts bit-identical to an undisturbed run")
-        r.details = {"kills": [{"at": s["plan"], "logged_steps_before_kill": s["logged_before_kill"],
-                                "checkpoint_steps_after_kill": s["checkpoints"]} for s in seen]}
+        at = ", ".join(
+            "deployment"
+            if k["plan"][0] == "end"
+            else f"{k['plan'][1][0]} step {k['logged_before_kill'].get(k['plan'][1][0], 0)}"
+            for k in seen
+        )
+        r.outcome = (
+            f"every file whole after each kill (killed at: {at}); all three stages' weights and Adam "
+            "state, metrics.json, curves and rollouts bit-identical to an undisturbed run"
+        )
+        r.details = {
+            "kills": [
+                {
+                    "at": s["plan"],
+                    "logged_steps_before_kill": s["logged_before_kill"],
+                    "checkpoint_steps_after_kill": s["checkpoints"],
+                }
+                for s in seen
+            ]
+        }
 
 
 # ---------------------------------------------------------------------------
 # SIGTERM and SIGUSR2: checkpoint, exit 143, resume.
 
+
 @pytest.mark.slow
-def test_sigterm_and_sigusr2_during_training_checkpoint_and_exit_143_within_10_s(preset, reference, tmp_path,
-                                                                                reliability):
+def test_sigterm_and_sigusr2_during_training_checkpoint_and_exit_143_within_10_s(
+    preset, reference, tmp_path, reliability
+):
     rng = random.Random(15)
     runs, cache = tmp_path / "runs", tmp_path / "cache"
     run = run_dir_of(runs)
     curve = run / "world_model" / "metrics.jsonl"
     argv, env = train_argv(preset, runs), child_env(cache)
-    with reliability.record("fault", "SIGTERM, then SIGUSR2, to `nfwm train` while it trains "
-                                     "(a rerun after each)") as r:
+    with reliability.record(
+        "fault", "SIGTERM, then SIGUSR2, to `nfwm train` while it trains (a rerun after each)"
+    ) as r:
         seen = []
         for signum, k in zip((signal.SIGTERM, signal.SIGUSR2), sorted(rng.sample(range(5, STEPS - 5), 2))):
             name = signal.Signals(signum).name
@@ -533,13 +622,18 @@ def test_sigterm_and_sigusr2_during_training_checkpoint_and_exit_143_within_10_s
         r.outcome = "; ".join(seen) + "; the rerun resumed to bit-identical results"
 
 
-SIGNAL_OUTSIDE_FIT = ("`nfwm train` installs its SIGTERM/SIGUSR2 handlers only inside training.fit: a signal "
-                      "while the data is generated or the model evaluated kills it with the default action "
-                      "(status -15 / -12, not 143)")
+SIGNAL_OUTSIDE_FIT = (
+    "`nfwm train` installs its SIGTERM/SIGUSR2 handlers only inside training.fit: a signal "
+    "while the data is generated or the model evaluated kills it with the default action "
+    "(status -15 / -12, not 143)"
+)
 
 
-@pytest.mark.parametrize("signum, phase", [(signal.SIGTERM, "data generation"), (signal.SIGUSR2, "evaluation")],
-                         ids=["SIGTERM-data", "SIGUSR2-evaluation"])
+@pytest.mark.parametrize(
+    "signum, phase",
+    [(signal.SIGTERM, "data generation"), (signal.SIGUSR2, "evaluation")],
+    ids=["SIGTERM-data", "SIGUSR2-evaluation"],
+)
 def test_signal_outside_training_also_exits_143(preset, tmp_path, signum, phase, reliability):
     # Large sets make the phase before training (data) and after it (evaluation) last seconds.
     sets = ["data.n_train=2000", "data.n_test=1000", "train.steps=4", "train.eval_every=0"]
@@ -568,6 +662,7 @@ def test_signal_outside_training_also_exits_143(preset, tmp_path, signum, phase,
 # ---------------------------------------------------------------------------
 # Killing `nfwm report` and `nfwm reproduce` midway.
 
+
 @pytest.mark.slow
 def test_sigkill_of_nfwm_report_leaves_no_half_written_file(tmp_path, reliability):
     runs = build_runs(tmp_path / "runs", conv_lstm=True)
@@ -576,13 +671,17 @@ def test_sigkill_of_nfwm_report_leaves_no_half_written_file(tmp_path, reliabilit
     def report_argv(out):
         return [sys.executable, "-m", "nfwm", "report", str(runs), "--out", str(out), "--n-boot", "50"]
 
-    with reliability.record("fault", "SIGKILL of `nfwm report` at seeded random times over a synthetic "
-                                     "runs directory") as r:
+    with reliability.record(
+        "fault", "SIGKILL of `nfwm report` at seeded random times over a synthetic runs directory"
+    ) as r:
         t0 = time.monotonic()
         run_to_end(report_argv(tmp_path / "complete"), env, tmp_path / "logs", "complete")
         duration = time.monotonic() - t0
-        complete = {str(p.relative_to(tmp_path / "complete")): p.read_bytes()
-                    for p in (tmp_path / "complete").rglob("*") if p.is_file()}
+        complete = {
+            str(p.relative_to(tmp_path / "complete")): p.read_bytes()
+            for p in (tmp_path / "complete").rglob("*")
+            if p.is_file()
+        }
         assert {"results.json", "results_macros.tex", "report.md"} <= complete.keys()
         rng = random.Random(7)
         present = []
@@ -594,8 +693,10 @@ def test_sigkill_of_nfwm_report_leaves_no_half_written_file(tmp_path, reliabilit
             stats = check_whole(out, references=complete)  # each file present equals the complete one
             present.append(stats["files"])
         r.details = {"files_present_after_each_kill": present, "of": len(complete)}
-        r.outcome = (f"after each kill every file present was byte-identical to the complete report's "
-                     f"({present} of {len(complete)} files present)")
+        r.outcome = (
+            f"after each kill every file present was byte-identical to the complete report's "
+            f"({present} of {len(complete)} files present)"
+        )
 
 
 def _kill_training_processes(runs: Path, since: float) -> int:
@@ -634,8 +735,11 @@ def test_sigkill_of_nfwm_reproduce_leaves_no_half_written_file(preset, reference
     env = child_env(cache)
     rng = random.Random(11)
     plan = [("time", round(rng.uniform(4.0, 9.0), 2)), ("report", round(rng.uniform(0, 4), 2))]
-    with reliability.record("fault", "SIGKILL of `nfwm reproduce` and its trainings at seeded random times "
-                                     "(a crashed node), then the same command again") as r:
+    with reliability.record(
+        "fault",
+        "SIGKILL of `nfwm reproduce` and its trainings at seeded random times "
+        "(a crashed node), then the same command again",
+    ) as r:
         seen = []
         for i, (kind, arg) in enumerate(plan):
             child = Child(reproduce_argv(preset, runs), env, tmp_path / "logs", f"kill{i}")
@@ -653,8 +757,10 @@ def test_sigkill_of_nfwm_reproduce_leaves_no_half_written_file(preset, reference
         check_whole(runs, cache)
         assert json.loads((runs / "report" / "results.json").read_text())["runs"]
         assert_same_results(results_of(run_dir_of(runs, seed=0)), reference["results"])
-        r.outcome = ("every file whole after each kill; the rerun finished both runs (seed 0 bit-identical to "
-                     "an undisturbed run) and a whole report")
+        r.outcome = (
+            "every file whole after each kill; the rerun finished both runs (seed 0 bit-identical to "
+            "an undisturbed run) and a whole report"
+        )
         r.details = {"kills": seen}
 
 
@@ -681,12 +787,14 @@ def test_two_concurrent_reproduce_train_each_run_once_and_write_a_whole_report(p
         doc = json.loads((runs / "report" / "results.json").read_text())
         assert [ln for ln in doc["missing"]["runs"] if "ballistic/neural_field" in ln] == []
         r.trials = 1
-        r.outcome = (f"each of the {n} runs trained exactly once (train.log, sweep.jsonl); both sweeps exit 0; "
-                     "report whole")
+        r.outcome = (
+            f"each of the {n} runs trained exactly once (train.log, sweep.jsonl); both sweeps exit 0; report whole"
+        )
 
 
 # ---------------------------------------------------------------------------
 # A full disk.
+
 
 @pytest.fixture
 def small_fs(tmp_path):
@@ -715,18 +823,17 @@ def fill(mnt: Path, leave: int) -> Path:
     return filler
 
 
-APPEND_JSONL_ENOSPC = ("nfwm.io.append_jsonl does not turn ENOSPC into NfwmError: a full disk while a "
-                       "metrics.jsonl line is appended ends `nfwm train` with a traceback and exit 1")
+APPEND_JSONL_ENOSPC = (
+    "nfwm.io.append_jsonl does not turn ENOSPC into NfwmError: a full disk while a "
+    "metrics.jsonl line is appended ends `nfwm train` with a traceback and exit 1"
+)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("where", [
-    "checkpoint",
-    "dataset cache",
-    "metrics line",
-])
-def test_full_disk_is_a_one_line_error_and_the_run_resumes_after_freeing_space(preset, reference, small_fs, tmp_path,
-                                                                               where, reliability):
+@pytest.mark.parametrize("where", ["checkpoint", "dataset cache", "metrics line"])
+def test_full_disk_is_a_one_line_error_and_the_run_resumes_after_freeing_space(
+    preset, reference, small_fs, tmp_path, where, reliability
+):
     page = 4096
     if where == "checkpoint":  # room for the first checkpoint, not for the second beside it
         runs, cache, leave = small_fs / "runs", tmp_path / "cache", int(1.5 * reference["checkpoint_bytes"]) + 4 * page
@@ -744,8 +851,9 @@ def test_full_disk_is_a_one_line_error_and_the_run_resumes_after_freeing_space(p
         err = child.stderr().strip()
         last = err.splitlines()[-1] if err else ""
         r.trials = 1
-        assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, \
+        assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (
             f"exit {rc}{' with a traceback' if 'Traceback' in err else ''}, ending `{last}`"
+        )
         assert err.startswith("nfwm: error: no space left to write"), err
         ckpt = run / "world_model" / checkpoint.FILENAME
         kept = "nothing else written"
@@ -763,6 +871,8 @@ def test_full_disk_is_a_one_line_error_and_the_run_resumes_after_freeing_space(p
         filler.unlink()  # free the space, then the same command
         run_to_end(argv, env, tmp_path / "logs", "after")
         assert_same_results(results_of(run), reference["results"])
-        file = err[len("nfwm: error: no space left to write "):].split(":")[0]
-        r.outcome = (f"exit 2, one line `no space left to write {Path(file).name}: free some disk space and "
-                     f"rerun`; {kept}; after freeing space the same command finished with bit-identical results")
+        file = err[len("nfwm: error: no space left to write ") :].split(":")[0]
+        r.outcome = (
+            f"exit 2, one line `no space left to write {Path(file).name}: free some disk space and "
+            f"rerun`; {kept}; after freeing space the same command finished with bit-identical results"
+        )

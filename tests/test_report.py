@@ -50,7 +50,7 @@ def ball_rollouts(seed: int, model: str, H: int = 8, W: int = 8, k: int = 4) -> 
     pos = pos + np.arange(k)[:, None, None] * 0.3
     yy, xx = np.mgrid[0:H, 0:W]
     dx, dy = xx[None, None] - pos[..., 0, None, None], yy[None, None] - pos[..., 1, None, None]
-    frames = np.exp(-(dx ** 2 + dy ** 2) / 2)
+    frames = np.exp(-(dx**2 + dy**2) / 2)
     L = T - N_OBS - 1
     if model == "neural_field":
         d = np.full((k, L), 0.5)
@@ -60,9 +60,15 @@ def ball_rollouts(seed: int, model: str, H: int = 8, W: int = 8, k: int = 4) -> 
         d[1, 2] = 10.0 + seed
     else:
         d = np.full((k, L), 0.4)
-    return {"frames": frames.astype(np.float32), "preds": (0.9 * frames[:, 1:]).astype(np.float32),
-            "positions": pos.astype(np.float32), "pred_centroids": pos[:, N_OBS:] + 0.2,
-            "true_centroids": pos[:, N_OBS:], "displacements": d, "n_observed": np.int64(N_OBS)}
+    return {
+        "frames": frames.astype(np.float32),
+        "preds": (0.9 * frames[:, 1:]).astype(np.float32),
+        "positions": pos.astype(np.float32),
+        "pred_centroids": pos[:, N_OBS:] + 0.2,
+        "true_centroids": pos[:, N_OBS:],
+        "displacements": d,
+        "n_observed": np.int64(N_OBS),
+    }
 
 
 def arm_masks(k: int, H: int = 6, W: int = 10) -> tuple[np.ndarray, np.ndarray]:
@@ -72,13 +78,14 @@ def arm_masks(k: int, H: int = 6, W: int = 10) -> tuple[np.ndarray, np.ndarray]:
     ball = np.zeros((k, T, H, W), bool)
     for t in range(T):
         c = t % 3
-        arm[:, t, 3:6, c:c + 3] = True
-        ball[:, t, 0:2, 6 + t % 3: 8 + t % 3] = True
+        arm[:, t, 3:6, c : c + 3] = True
+        ball[:, t, 0:2, 6 + t % 3 : 8 + t % 3] = True
     return arm, ball
 
 
-def arm_rollouts(sel: list[float], k: int = 2, with_channels: bool = True, observed_sel: float | None = None,
-                 H: int = 6, W: int = 10) -> dict:
+def arm_rollouts(
+    sel: list[float], k: int = 2, with_channels: bool = True, observed_sel: float | None = None, H: int = 6, W: int = 10
+) -> dict:
     """A catching run's rollouts.npz whose motor channels have exactly the selectivities `sel`.
 
     preds[:, t] is 0.5 over the arm and 0.25 over the ball of frame t + 1 (ratio 2); motor
@@ -94,9 +101,14 @@ def arm_rollouts(sel: list[float], k: int = 2, with_channels: bool = True, obser
         for t in range(T - 1):
             si = observed_sel if (observed_sel is not None and t < N_OBS - 1) else s
             chans[:, t, i] = sign * (0.2 * si * arm[:, t + 1] + 0.1 * ball[:, t + 1])
-    out = {"frames": (arm | ball).astype(np.float32), "preds": preds.astype(np.float32),
-           "masks": np.stack([arm, ball], axis=2), "motors": np.zeros((k, T, 4), np.float32),
-           "positions": np.zeros((k, T, 2, 2), np.float32), "n_observed": np.int64(N_OBS)}
+    out = {
+        "frames": (arm | ball).astype(np.float32),
+        "preds": preds.astype(np.float32),
+        "masks": np.stack([arm, ball], axis=2),
+        "motors": np.zeros((k, T, 4), np.float32),
+        "positions": np.zeros((k, T, 2, 2), np.float32),
+        "n_observed": np.int64(N_OBS),
+    }
     if with_channels:
         out["motor_channels"] = chans.astype(np.float32)
     return out
@@ -118,6 +130,7 @@ def loss_curve(model: str, seed: int, scale: float) -> list[dict]:
 def build_runs(root: Path, seeds=SEEDS, skip: tuple = (), conv_lstm: bool = False) -> Path:
     """A runs directory with every group the paper's macros need; `skip` lists groups
     "experiment/world/model" to leave out."""
+
     def want(group):
         return group not in skip
 
@@ -131,13 +144,31 @@ def build_runs(root: Path, seeds=SEEDS, skip: tuple = (), conv_lstm: bool = Fals
                 atomic_savez(d / "rollouts.npz", **ball_rollouts(seed, model))
                 atomic_write_jsonl(d / "world_model" / "metrics.jsonl", loss_curve(model, seed, losses[model][i]))
                 per_step = [losses[model][i] * (1 + 0.1 * j) for j in range(T - N_OBS)]
-                extra = {"vae_reconstruction": {"mse": 1e-4 * (1 + i), "empty_frame_mse": 3e-3,
-                                                "ratio": 1e-4 * (1 + i) / 3e-3}} if model == "vae_lstm" else {}
-                atomic_write_json(d / "metrics.json", {
-                    "experiment": "prediction", "world": world, "model": model, "seed": seed,
-                    "blind_mse": losses[model][i], "mse_per_blind_step": per_step,
-                    "references": {"empty_frame": 3e-3, "last_observed": 5e-3},
-                    "beats_references": losses[model][i] < 3e-3, **extra})
+                extra = (
+                    {
+                        "vae_reconstruction": {
+                            "mse": 1e-4 * (1 + i),
+                            "empty_frame_mse": 3e-3,
+                            "ratio": 1e-4 * (1 + i) / 3e-3,
+                        }
+                    }
+                    if model == "vae_lstm"
+                    else {}
+                )
+                atomic_write_json(
+                    d / "metrics.json",
+                    {
+                        "experiment": "prediction",
+                        "world": world,
+                        "model": model,
+                        "seed": seed,
+                        "blind_mse": losses[model][i],
+                        "mse_per_blind_step": per_step,
+                        "references": {"empty_frame": 3e-3, "last_observed": 5e-3},
+                        "beats_references": losses[model][i] < 3e-3,
+                        **extra,
+                    },
+                )
     for model, rates in CATCH.items():
         if not want(f"catching/arm/{model}"):
             continue
@@ -154,14 +185,31 @@ def build_runs(root: Path, seeds=SEEDS, skip: tuple = (), conv_lstm: bool = Fals
             if model != "physics":
                 atomic_write_jsonl(d / "world_model" / "metrics.jsonl", loss_curve(model, seed, 1e-2))
                 wm = {"test_blind_mse": ARM_LOSS[seed] * (2 if model == "vae_lstm" else 1)}
-            curve = {"step": [10, 20, 30], "catch_value": [0.2, 0.4, 0.5 + 0.01 * i],
-                     "eval_step": [0, 20, 30], "real_catch_rate": [0.05, rates[i] / 2, rates[i]]}
-            atomic_write_json(d / "metrics.json", {
-                "experiment": "catching", "world": "arm", "model": model, "seed": seed,
-                "catch_rate": rates[i], "n_episodes": 100, "world_model": wm, "policy": {"curve": curve},
-                "diagnostics": {"ball_probe": None if model == "physics" else
-                                {"final_prob_with_ball": 0.9, "final_prob_without_ball": 0.01 * (seed + 1)},
-                                "imagined_vs_real": {"final_gap": 0.1 * seed}}})
+            curve = {
+                "step": [10, 20, 30],
+                "catch_value": [0.2, 0.4, 0.5 + 0.01 * i],
+                "eval_step": [0, 20, 30],
+                "real_catch_rate": [0.05, rates[i] / 2, rates[i]],
+            }
+            atomic_write_json(
+                d / "metrics.json",
+                {
+                    "experiment": "catching",
+                    "world": "arm",
+                    "model": model,
+                    "seed": seed,
+                    "catch_rate": rates[i],
+                    "n_episodes": 100,
+                    "world_model": wm,
+                    "policy": {"curve": curve},
+                    "diagnostics": {
+                        "ball_probe": None
+                        if model == "physics"
+                        else {"final_prob_with_ball": 0.9, "final_prob_without_ball": 0.01 * (seed + 1)},
+                        "imagined_vs_real": {"final_gap": 0.1 * seed},
+                    },
+                },
+            )
     return root
 
 
@@ -316,8 +364,15 @@ def test_missing_runs_are_gaps_listed_and_never_filled(tmp_path):
     paths = report.write_report(root, figures=False, n_boot=100)
     doc = json.loads(paths["results"].read_text())
     parsed = macros.parse_macros(paths["macros"].read_text())
-    for name in ("puckVAEPredLossMedian", "puckTestU", "puckTestPFormatted", "dpmcPhysicsCatchMedian",
-                 "dpmcNFvsPhysicsTestP", "dpmcNFTransferEfficiency", "dpmcVAETransferEfficiency"):
+    for name in (
+        "puckVAEPredLossMedian",
+        "puckTestU",
+        "puckTestPFormatted",
+        "dpmcPhysicsCatchMedian",
+        "dpmcNFvsPhysicsTestP",
+        "dpmcNFTransferEfficiency",
+        "dpmcVAETransferEfficiency",
+    ):
         assert parsed[name] == MISSING, name
         assert name in doc["missing"]["macros"]
     assert parsed["ballisticNFPredLossMedian"] == "0.002000" and parsed["puckNFPredLossMedian"] == "0.000060"
@@ -325,7 +380,7 @@ def test_missing_runs_are_gaps_listed_and_never_filled(tmp_path):
     assert "prediction/puck/vae_lstm/seed0: no run" in doc["missing"]["runs"]
     assert "catching/arm/physics/seed1: started, not finished" in doc["missing"]["runs"]
     md = paths["report"].read_text()
-    missing_section = md[md.index("## Missing"): md.index("## The paper's numbers")]
+    missing_section = md[md.index("## Missing") : md.index("## The paper's numbers")]
     assert "`prediction/puck/vae_lstm/seed2: no run`" in missing_section
     assert "`dpmcPhysicsCatchMedian`" in missing_section
     status = {f["claim"].split(":")[0] + str(i): f["status"] for i, f in enumerate(doc["findings"])}
@@ -376,9 +431,14 @@ def test_training_precision_counts_every_trained_stage_of_the_finished_runs():
     metrics_by = {
         ("prediction", "ballistic", "neural_field"): {0: {"train": bf16}, 1: {"train": bf16}},
         ("prediction", "ballistic", "vae_lstm"): {0: {"train": {"stages": {"vae": {}, "lstm": {}}}}},  # before the key
-        ("catching", "arm", "neural_field"): {0: {"world_model": {"train": bf16}, "catch_predictor": {"train": bf16},
-                                                  "policy": {"train": {**bf16, "stages": {"policy": {}}}},
-                                                  "config": {"train": {"precision": "auto", "stages": 1}}}},
+        ("catching", "arm", "neural_field"): {
+            0: {
+                "world_model": {"train": bf16},
+                "catch_predictor": {"train": bf16},
+                "policy": {"train": {**bf16, "stages": {"policy": {}}}},
+                "config": {"train": {"precision": "auto", "stages": 1}},
+            }
+        },
     }
     assert report.training_precisions(metrics_by) == {"bfloat16": 5, "float32": 2}
     assert report.training_precisions({}) == {}

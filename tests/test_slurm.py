@@ -31,8 +31,9 @@ def slurm_env():
     """The environment that reaches the test cluster; stops the daemons after if it started them."""
     pytest.importorskip("submitit")
     try:
-        out = subprocess.run(["bash", str(ROOT / ".ci" / "slurm_setup.sh")], capture_output=True, text=True,
-                             timeout=900)
+        out = subprocess.run(
+            ["bash", str(ROOT / ".ci" / "slurm_setup.sh")], capture_output=True, text=True, timeout=900
+        )
     except (OSError, subprocess.TimeoutExpired) as exc:
         pytest.skip(f"cannot start Slurm: {exc}")
     if out.returncode != 0:
@@ -50,12 +51,21 @@ def test_slurm_sweep_finishes_both_runs_and_resumes_a_preempted_one(tmp_path, sl
     preset = tmp_path / "preset.toml"
     preset.write_text(PRESET.format(seeds=2).replace('"neural_field", "vae_lstm"', '"neural_field"'))
     calls = tmp_path / "calls.jsonl"
-    s = {"preset": preset, "runs": tmp_path / "runs", "train_cmd": write_fake_train(tmp_path),
-         "overrides": [f'extra.fake_calls="{calls}"', f'extra.fake_slow="{slow}"', "extra.fake_steps=6",
-                       "extra.fake_step_s=0.25"]}
+    s = {
+        "preset": preset,
+        "runs": tmp_path / "runs",
+        "train_cmd": write_fake_train(tmp_path),
+        "overrides": [
+            f'extra.fake_calls="{calls}"',
+            f'extra.fake_slow="{slow}"',
+            "extra.fake_steps=6",
+            "extra.fake_step_s=0.25",
+        ],
+    }
     cmd = cli_command(s, "--executor", "slurm", "--time-min", "5", "--cpus", "1", "--mem-gb", "1")
-    driver = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=slurm_env,
-                              cwd=tmp_path)
+    driver = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=slurm_env, cwd=tmp_path
+    )
     log = s["runs"] / "sweep.jsonl"
     job = None
     try:
@@ -125,8 +135,23 @@ def test_slurm_sweep_with_the_real_train_command_then_the_report(tmp_path, slurm
     preset = tmp_path / "tiny.toml"
     preset.write_text(REAL_PRESET)
     runs = tmp_path / "runs"
-    cmd = [sys.executable, "-m", "nfwm", "reproduce", "--preset", str(preset), "--runs", str(runs),
-           "--executor", "slurm", "--time-min", "10", "--cpus", "1", "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "nfwm",
+        "reproduce",
+        "--preset",
+        str(preset),
+        "--runs",
+        str(runs),
+        "--executor",
+        "slurm",
+        "--time-min",
+        "10",
+        "--cpus",
+        "1",
+        "--no-progress",
+    ]
     out = subprocess.run(cmd, capture_output=True, text=True, env=slurm_env, cwd=tmp_path, timeout=150)
     assert out.returncode == 0, out.stdout + out.stderr
     for model in ("neural_field", "vae_lstm"):

@@ -20,7 +20,7 @@ from nfwm import sweep
 from nfwm.config import load_preset
 from nfwm.io import NfwmError, file_lock, read_jsonl
 
-FAKE_TRAIN = r'''
+FAKE_TRAIN = r"""
 import argparse, json, os, signal, sys, time
 
 p = argparse.ArgumentParser()
@@ -59,7 +59,7 @@ for step in range(start, steps):
     time.sleep(float(sets.get("extra.fake_step_s", "0.05")))
 json.dump({"run": key, "resumed_from": start, "steps": steps}, open(os.path.join(run, ".m.tmp"), "w"))
 os.replace(os.path.join(run, ".m.tmp"), os.path.join(run, "metrics.json"))
-'''
+"""
 
 PRESET = """
 [sweep]
@@ -101,14 +101,26 @@ def setup(tmp_path):
 
 def run_sweep(s, **kwargs):
     kwargs.setdefault("overrides", s["overrides"])
-    return sweep.reproduce(s["preset"], s["runs"], train_cmd=s["train_cmd"], progress=False, report=False,
-                           poll_s=0.05, **kwargs)
+    return sweep.reproduce(
+        s["preset"], s["runs"], train_cmd=s["train_cmd"], progress=False, report=False, poll_s=0.05, **kwargs
+    )
 
 
 def cli_command(s, *extra):
     """`python -m nfwm.sweep` (the same as `nfwm reproduce`) with the fake train command."""
-    cmd = [sys.executable, "-m", "nfwm.sweep", "--preset", str(s["preset"]), "--runs", str(s["runs"]),
-           "--train-cmd", " ".join(s["train_cmd"]), "--no-progress", "--no-report"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "nfwm.sweep",
+        "--preset",
+        str(s["preset"]),
+        "--runs",
+        str(s["runs"]),
+        "--train-cmd",
+        " ".join(s["train_cmd"]),
+        "--no-progress",
+        "--no-report",
+    ]
     for text in s["overrides"]:
         cmd += ["--set", text]
     return cmd + list(extra)
@@ -116,6 +128,7 @@ def cli_command(s, *extra):
 
 # ---------------------------------------------------------------------------
 # The grid.
+
 
 def test_default_grid_is_the_papers():
     specs = sweep.grid({})
@@ -129,31 +142,50 @@ def test_default_grid_is_the_papers():
 
 
 def test_grid_reads_the_sweep_table_and_arguments_replace_it():
-    preset = {"sweep": {"seeds": 10, "prediction_worlds": ["puck"], "prediction_models": ["conv_lstm"],
-                        "catching_models": ["neural_field"]}}
+    preset = {
+        "sweep": {
+            "seeds": 10,
+            "prediction_worlds": ["puck"],
+            "prediction_models": ["conv_lstm"],
+            "catching_models": ["neural_field"],
+        }
+    }
     specs = sweep.grid(preset)
     assert len(specs) == 10 + 10
-    assert {s.key for s in specs if s.seed == 9} == {"prediction/puck/conv_lstm/seed9",
-                                                      "catching/arm/neural_field/seed9"}
+    assert {s.key for s in specs if s.seed == 9} == {
+        "prediction/puck/conv_lstm/seed9",
+        "catching/arm/neural_field/seed9",
+    }
     only = sweep.grid(preset, seeds=2, experiments=["catching"])
     assert [s.key for s in only] == ["catching/arm/neural_field/seed0", "catching/arm/neural_field/seed1"]
     assert only[0].run_dir("runs") == Path("runs/catching/arm/neural_field/seed0")
 
 
 def test_skip_leaves_run_groups_out_of_the_grid():
-    preset = {"sweep": {"prediction_models": ["neural_field", "vae_lstm_pixel"], "catching_models": ["physics"],
-                        "skip": ["prediction/puck/vae_lstm_pixel"]}}
+    preset = {
+        "sweep": {
+            "prediction_models": ["neural_field", "vae_lstm_pixel"],
+            "catching_models": ["physics"],
+            "skip": ["prediction/puck/vae_lstm_pixel"],
+        }
+    }
     groups = {(s.experiment, s.world, s.model) for s in sweep.grid(preset)}
-    assert groups == {("prediction", "ballistic", "neural_field"), ("prediction", "puck", "neural_field"),
-                      ("prediction", "ballistic", "vae_lstm_pixel"), ("catching", "arm", "physics")}
+    assert groups == {
+        ("prediction", "ballistic", "neural_field"),
+        ("prediction", "puck", "neural_field"),
+        ("prediction", "ballistic", "vae_lstm_pixel"),
+        ("catching", "arm", "physics"),
+    }
     assert len(sweep.grid(preset, seeds=10)) == 4 * 10
 
 
 def test_the_quick_grid_runs_the_baselines_beyond_the_paper():
     quick = load_preset("quick")
     specs = sweep.grid(quick)
-    by = {(s.experiment, s.world): {t.model for t in specs if (t.experiment, t.world) == (s.experiment, s.world)}
-          for s in specs}
+    by = {
+        (s.experiment, s.world): {t.model for t in specs if (t.experiment, t.world) == (s.experiment, s.world)}
+        for s in specs
+    }
     assert by[("prediction", "ballistic")] == {"neural_field", "vae_lstm", "vae_lstm_pixel", "conv_lstm"}
     assert by[("prediction", "puck")] == {"neural_field", "vae_lstm", "conv_lstm"}
     assert by[("catching", "arm")] == {"neural_field", "vae_lstm", "conv_lstm", "physics", "physics_predictor"}
@@ -174,22 +206,25 @@ def test_make_reproduce_passes_seeds_through():
     assert "--seeds" not in [ln for ln in out.stdout.splitlines() if "nfwm reproduce" in ln][-1]
 
 
-@pytest.mark.parametrize("table, named", [
-    ({"seed": 3}, "sweep.seed"),
-    ({"skip": "prediction/puck/vae_lstm"}, "sweep.skip"),
-    ({"skip": ["prediction/puck"]}, "sweep.skip"),
-    ({"skip": ["prediction/puck/conv_lstm"]}, "sweep.skip"),  # not a group of this grid
-    ({"skip": ["catching/arm/physics", "catching/arm/physics"]}, "sweep.skip"),
-    ({"prediction_world": ["ballistic"]}, "sweep.prediction_world"),
-    ({"seeds": 0}, "sweep.seeds"),
-    ({"seeds": "3"}, "sweep.seeds"),
-    ({"seeds": True}, "sweep.seeds"),
-    ({"prediction_models": []}, "sweep.prediction_models"),
-    ({"prediction_models": "neural_field"}, "sweep.prediction_models"),
-    ({"catching_models": ["physics", "physics"]}, "sweep.catching_models"),
-    ({"prediction_worlds": ["ball istic"]}, "sweep.prediction_worlds"),
-    ({"experiments": ["predict"]}, "sweep.experiments"),
-])
+@pytest.mark.parametrize(
+    "table, named",
+    [
+        ({"seed": 3}, "sweep.seed"),
+        ({"skip": "prediction/puck/vae_lstm"}, "sweep.skip"),
+        ({"skip": ["prediction/puck"]}, "sweep.skip"),
+        ({"skip": ["prediction/puck/conv_lstm"]}, "sweep.skip"),  # not a group of this grid
+        ({"skip": ["catching/arm/physics", "catching/arm/physics"]}, "sweep.skip"),
+        ({"prediction_world": ["ballistic"]}, "sweep.prediction_world"),
+        ({"seeds": 0}, "sweep.seeds"),
+        ({"seeds": "3"}, "sweep.seeds"),
+        ({"seeds": True}, "sweep.seeds"),
+        ({"prediction_models": []}, "sweep.prediction_models"),
+        ({"prediction_models": "neural_field"}, "sweep.prediction_models"),
+        ({"catching_models": ["physics", "physics"]}, "sweep.catching_models"),
+        ({"prediction_worlds": ["ball istic"]}, "sweep.prediction_worlds"),
+        ({"experiments": ["predict"]}, "sweep.experiments"),
+    ],
+)
 def test_bad_sweep_keys_name_the_key(table, named):
     with pytest.raises(NfwmError, match=named.replace(".", r"\.")):
         sweep.grid({"sweep": table})
@@ -210,6 +245,7 @@ def test_bad_arguments_are_one_line_errors(setup):
 # ---------------------------------------------------------------------------
 # The local executor.
 
+
 def test_runs_every_run_then_skips_finished_ones(setup):
     done_before = setup["runs"] / "prediction/ballistic/vae_lstm/seed1"
     done_before.mkdir(parents=True)
@@ -217,10 +253,12 @@ def test_runs_every_run_then_skips_finished_ones(setup):
 
     result = run_sweep(setup, jobs=2)
     assert result.returncode == 0
-    assert result.statuses == {"prediction/ballistic/neural_field/seed0": "done",
-                               "prediction/ballistic/neural_field/seed1": "done",
-                               "prediction/ballistic/vae_lstm/seed0": "done",
-                               "prediction/ballistic/vae_lstm/seed1": "finished"}
+    assert result.statuses == {
+        "prediction/ballistic/neural_field/seed0": "done",
+        "prediction/ballistic/neural_field/seed1": "done",
+        "prediction/ballistic/vae_lstm/seed0": "done",
+        "prediction/ballistic/vae_lstm/seed1": "finished",
+    }
     calls = calls_of(setup["calls"])
     assert sorted(c["run"] for c in calls) == sorted(k for k, v in result.statuses.items() if v == "done")
     # Two workers share the cores: each gets half of them as torch threads.
@@ -297,8 +335,9 @@ def test_two_concurrent_sweeps_train_every_run_exactly_once(setup):
 
 def test_sigterm_checkpoints_the_runs_and_a_rerun_resumes_them(setup):
     setup["overrides"] += ["extra.fake_steps=100", "extra.fake_step_s=0.05"]
-    proc = subprocess.Popen(cli_command(setup, "--jobs", "2"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    proc = subprocess.Popen(
+        cli_command(setup, "--jobs", "2"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     deadline = time.time() + 30
     while len(calls_of(setup["calls"])) < 2 and time.time() < deadline:
         time.sleep(0.05)
@@ -327,12 +366,24 @@ def test_report_is_written_when_every_run_finished(setup, monkeypatch, capsys):
 
     written = []
     fake = types.ModuleType("nfwm.analysis.report")
-    fake.write_report = lambda runs_dir: written.append(runs_dir) or {
-        "report": runs_dir / "report.md", "macros": runs_dir / "m.tex",
-        "fig1.png": runs_dir / "figures" / "fig1.png", "fig1.pdf": runs_dir / "figures" / "fig1.pdf"}
+    fake.write_report = lambda runs_dir: (
+        written.append(runs_dir)
+        or {
+            "report": runs_dir / "report.md",
+            "macros": runs_dir / "m.tex",
+            "fig1.png": runs_dir / "figures" / "fig1.png",
+            "fig1.pdf": runs_dir / "figures" / "fig1.pdf",
+        }
+    )
     monkeypatch.setitem(sys.modules, "nfwm.analysis.report", fake)
-    result = sweep.reproduce(setup["preset"], setup["runs"], train_cmd=setup["train_cmd"],
-                             overrides=setup["overrides"], progress=False, poll_s=0.05)
+    result = sweep.reproduce(
+        setup["preset"],
+        setup["runs"],
+        train_cmd=setup["train_cmd"],
+        overrides=setup["overrides"],
+        progress=False,
+        poll_s=0.05,
+    )
     assert result.returncode == 0 and written == [setup["runs"].resolve()]
     assert result.report["macros"].name == "m.tex"
     out = capsys.readouterr().out
@@ -340,8 +391,9 @@ def test_report_is_written_when_every_run_finished(setup, monkeypatch, capsys):
     assert f"figures: 2 files in {setup['runs'].resolve() / 'figures'}" in out
 
     monkeypatch.setitem(sys.modules, "nfwm.analysis.report", None)  # not importable
-    result = sweep.reproduce(setup["preset"], setup["runs"], train_cmd=setup["train_cmd"],
-                             overrides=setup["overrides"], progress=False)
+    result = sweep.reproduce(
+        setup["preset"], setup["runs"], train_cmd=setup["train_cmd"], overrides=setup["overrides"], progress=False
+    )
     assert result.returncode == 0 and result.report is None
     assert "the report module is not available" in capsys.readouterr().out
 
@@ -349,12 +401,14 @@ def test_report_is_written_when_every_run_finished(setup, monkeypatch, capsys):
 # ---------------------------------------------------------------------------
 # The command line and the Slurm job, without a cluster.
 
+
 def test_cli_rejects_slurm_options_with_the_local_executor(setup):
     out = subprocess.run(cli_command(setup, "--partition", "gpu"), capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert out.stderr.strip() == "nfwm: error: --partition is an option of --executor slurm"
-    out = subprocess.run(cli_command(setup, "--executor", "slurm", "--time-min", "0"), capture_output=True,
-                         text=True, timeout=60)
+    out = subprocess.run(
+        cli_command(setup, "--executor", "slurm", "--time-min", "0"), capture_output=True, text=True, timeout=60
+    )
     assert out.returncode == 2 and "time_min must be an integer >= 1" in out.stderr
 
 
@@ -370,8 +424,15 @@ def test_slurm_job_checkpoints_its_training_and_requeues_itself(setup):
     from submitit.helpers import DelayedSubmission
 
     runs = setup["runs"].resolve()
-    ctx = sweep._Context(str(runs), str(setup["preset"]), [*setup["overrides"], "extra.fake_steps=200"],
-                         setup["train_cmd"], None, 1, "slurm")
+    ctx = sweep._Context(
+        str(runs),
+        str(setup["preset"]),
+        [*setup["overrides"], "extra.fake_steps=200"],
+        setup["train_cmd"],
+        None,
+        1,
+        "slurm",
+    )
     spec = sweep.RunSpec("prediction", "ballistic", "neural_field", 0)
     key = spec.key
     job = sweep.SlurmRun(ctx, spec, grace_s=20)

@@ -80,7 +80,7 @@ class TinyField(nn.Module):
         if self.calls == self.signal_at:
             os.kill(os.getpid(), self.signal_number)
         preds = self.rollout(frames, motors, n_observed)  # (B, T-1, 1, H, W)
-        blind = preds[:, n_observed - 1:]  # predictions of frames n_observed .. T-1
+        blind = preds[:, n_observed - 1 :]  # predictions of frames n_observed .. T-1
         loss = (blind - frames[:, n_observed:]).pow(2).mean()
         if self.calls == self.nan_at:
             loss = loss * float("nan")
@@ -117,15 +117,27 @@ def make_data(n=32, steps=10, size=12):
 
 
 def tiny_cfg(seed=1, **train):
-    return from_dict({
-        "world": "ballistic",
-        "seed": seed,
-        "model": {"name": "tiny"},
-        "data": {"n_train": 32, "n_test": 8, "seq_len": 10, "n_observed": 3},
-        "train": {"steps": 40, "batch_size": 8, "lr": 1e-2, "checkpoint_every": 10, "log_every": 5,
-                  "device": "cpu", "threads": 1, "warmup_steps": 3, "horizon_start": 2, "horizon_ramp_steps": 20,
-                  **train},
-    })
+    return from_dict(
+        {
+            "world": "ballistic",
+            "seed": seed,
+            "model": {"name": "tiny"},
+            "data": {"n_train": 32, "n_test": 8, "seq_len": 10, "n_observed": 3},
+            "train": {
+                "steps": 40,
+                "batch_size": 8,
+                "lr": 1e-2,
+                "checkpoint_every": 10,
+                "log_every": 5,
+                "device": "cpu",
+                "threads": 1,
+                "warmup_steps": 3,
+                "horizon_start": 2,
+                "horizon_ramp_steps": 20,
+                **train,
+            },
+        }
+    )
 
 
 def make_model(**hparams):
@@ -159,6 +171,7 @@ def assert_same_weights(a: dict, b: dict):
 
 # ---------------------------------------------------------------------------
 # Pure pieces.
+
 
 def test_lr_schedule_warmup_then_cosine():
     t = tiny_cfg(steps=100, warmup_steps=10, lr=1.0, lr_schedule="cosine").train
@@ -201,6 +214,7 @@ def test_resolve_device():
 # ---------------------------------------------------------------------------
 # Training.
 
+
 def test_tiny_fit_decreases_the_loss_and_logs(tmp_path):
     model = make_model()
     cfg = tiny_cfg(steps=80, horizon_ramp_steps=0, checkpoint_every=0, log_every=10)
@@ -231,8 +245,14 @@ def test_two_stage_model_trains_each_stage_on_its_own_parameters(tmp_path):
     model = TwoStage()
     a0, b0 = model.a.detach().clone(), model.b.detach().clone()
     snaps = []
-    out = fit(model, tiny_cfg(steps=20, lr=0.05), tmp_path, make_data(),
-              eval_fn=lambda m: snaps.append((m.a.detach().clone(), m.b.detach().clone())) or {}, progress=False)
+    out = fit(
+        model,
+        tiny_cfg(steps=20, lr=0.05),
+        tmp_path,
+        make_data(),
+        eval_fn=lambda m: snaps.append((m.a.detach().clone(), m.b.detach().clone())) or {},
+        progress=False,
+    )
     (a1, b1), (a2, b2) = snaps  # after stage 1, after stage 2
     assert not torch.equal(a1, a0) and torch.equal(b1, b0)
     assert torch.equal(a2, a1) and not torch.equal(b2, b1)
@@ -262,10 +282,12 @@ def test_load_model_and_config_from_a_checkpoint(tmp_path, monkeypatch):
     cfg = tiny_cfg(steps=10)
     fit(trained, cfg, tmp_path, make_data(), progress=False)
     built = []
-    monkeypatch.setattr(nfwm.models, "build_model",
-                        lambda name, frame_shape, motor_dim, **kw:
-                        built.append((name, frame_shape, motor_dim)) or TinyField(**kw),
-                        raising=False)
+    monkeypatch.setattr(
+        nfwm.models,
+        "build_model",
+        lambda name, frame_shape, motor_dim, **kw: built.append((name, frame_shape, motor_dim)) or TinyField(**kw),
+        raising=False,
+    )
     loaded = checkpoint.load_model(tmp_path)
     assert built == [("tiny", (1, 12, 12), 0)] and not loaded.training
     assert_same_weights(loaded.state_dict(), trained.state_dict())
@@ -332,14 +354,19 @@ def test_resume_ignores_execution_settings(tmp_path_factory, ref_default):
 # ---------------------------------------------------------------------------
 # Precision: bfloat16 autocast of the training step.
 
+
 def test_auto_precision_takes_bfloat16_only_on_a_cpu_with_amx(monkeypatch):
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     monkeypatch.setattr(precision, "cpu_has_amx", lambda: True)
     assert resolve_precision("auto", cpu) == "bfloat16" and resolve_precision("auto", cuda) == "float32"
     monkeypatch.setattr(precision, "cpu_has_amx", lambda: False)
     assert resolve_precision("auto", cpu) == "float32"
-    assert [resolve_precision(p, d) for p in ("float32", "bfloat16") for d in (cpu, cuda)] == \
-        ["float32", "float32", "bfloat16", "bfloat16"]
+    assert [resolve_precision(p, d) for p in ("float32", "bfloat16") for d in (cpu, cuda)] == [
+        "float32",
+        "float32",
+        "bfloat16",
+        "bfloat16",
+    ]
     with pytest.raises(NfwmError, match="train.precision='half' is invalid"):
         resolve_precision("half", cpu)
     # float32 hashes as a config from before the key existed, so those checkpoints still resume.
@@ -348,8 +375,9 @@ def test_auto_precision_takes_bfloat16_only_on_a_cpu_with_amx(monkeypatch):
     assert config_hash(tiny_cfg(precision="bfloat16")) != config_hash(plain) != config_hash(tiny_cfg(precision="auto"))
 
 
-@pytest.mark.parametrize("isa, amx", [(None, True), ("AVX512_CORE_AMX", True), ("ALL", True),
-                                      ("AVX512_CORE_BF16", False), ("avx2", False)])
+@pytest.mark.parametrize(
+    "isa, amx", [(None, True), ("AVX512_CORE_AMX", True), ("ALL", True), ("AVX512_CORE_BF16", False), ("avx2", False)]
+)
 def test_onednn_capped_below_amx_counts_as_no_amx(monkeypatch, isa, amx):
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)  # what cpuinfo says
     if isa is None:
@@ -398,6 +426,7 @@ def test_a_resumed_run_keeps_the_precision_it_began_with(tmp_path_factory, monke
 # ---------------------------------------------------------------------------
 # Refused checkpoints: each is left exactly as it was.
 
+
 @pytest.fixture()
 def partial_run(tmp_path):
     model = make_model()
@@ -409,15 +438,18 @@ def partial_run(tmp_path):
 
 def _damage_flip(data: bytes) -> bytes:
     i = len(data) - 50
-    return data[:i] + bytes([data[i] ^ 0xFF]) + data[i + 1:]
+    return data[:i] + bytes([data[i] ^ 0xFF]) + data[i + 1 :]
 
 
-@pytest.mark.parametrize("damage, match", [
-    (lambda d: b"not a checkpoint at all", "corrupt"),
-    (lambda d: d[: len(d) // 2], "corrupt"),
-    (_damage_flip, "sha256"),
-    (lambda d: d.replace(b"NFWM-CHECKPOINT 1\n", b"NFWM-CHECKPOINT 99\n", 1), "format version 99"),
-])
+@pytest.mark.parametrize(
+    "damage, match",
+    [
+        (lambda d: b"not a checkpoint at all", "corrupt"),
+        (lambda d: d[: len(d) // 2], "corrupt"),
+        (_damage_flip, "sha256"),
+        (lambda d: d.replace(b"NFWM-CHECKPOINT 1\n", b"NFWM-CHECKPOINT 99\n", 1), "format version 99"),
+    ],
+)
 def test_corrupt_or_other_version_checkpoint_is_refused(partial_run, damage, match):
     path = partial_run / "checkpoint.pt"
     path.write_bytes(damage(path.read_bytes()))
@@ -430,12 +462,15 @@ def test_corrupt_or_other_version_checkpoint_is_refused(partial_run, damage, mat
     assert {p.name: p.read_bytes() for p in partial_run.iterdir() if p.is_file()} == files
 
 
-@pytest.mark.parametrize("model_fn, cfg_fn, match", [
-    (lambda: make_model(channels=5), tiny_cfg, "model 'tiny'"),
-    (TwoStage, tiny_cfg, "model 'tiny'"),
-    (make_model, lambda: tiny_cfg(lr=3e-3), r"another config \(differs in: train.lr\)"),
-    (make_model, lambda: tiny_cfg(seed=2), r"differs in: seed"),
-])
+@pytest.mark.parametrize(
+    "model_fn, cfg_fn, match",
+    [
+        (lambda: make_model(channels=5), tiny_cfg, "model 'tiny'"),
+        (TwoStage, tiny_cfg, "model 'tiny'"),
+        (make_model, lambda: tiny_cfg(lr=3e-3), r"another config \(differs in: train.lr\)"),
+        (make_model, lambda: tiny_cfg(seed=2), r"differs in: seed"),
+    ],
+)
 def test_checkpoint_of_another_model_or_config_is_refused(partial_run, model_fn, cfg_fn, match):
     files = {p.name: p.read_bytes() for p in partial_run.iterdir() if p.is_file()}
     with pytest.raises(NfwmError, match=match):

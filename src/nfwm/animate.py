@@ -48,8 +48,10 @@ def pretrained_path(name: str) -> Path:
         raise NfwmError(f"unknown pretrained model {name!r}: choose one of {', '.join(PRETRAINED)}")
     path = Path(str(resources.files("nfwm") / "pretrained" / f"{name}.pt"))
     if not path.is_file():
-        raise NfwmError(f"no pretrained checkpoint {name!r} is shipped with this install ({path} is absent): "
-                        f"train one (nfwm train --preset quick ...) and pass its run directory instead")
+        raise NfwmError(
+            f"no pretrained checkpoint {name!r} is shipped with this install ({path} is absent): "
+            f"train one (nfwm train --preset quick ...) and pass its run directory instead"
+        )
     return path
 
 
@@ -71,8 +73,8 @@ def test_sequence(cfg, index: int = 0):
     # The experiments' own call: the arm's babbling draws depend on how many sequences are
     # simulated together, so only the whole test set gives back the same sequences.
     _, r = dataset(cfg.world, cfg.data.n_test, cfg.data.seq_len, TEST_SEED, cfg.data.world)
-    motors = None if r.motors is None else r.motors[index:index + 1]
-    return r.frames[index:index + 1], motors, cfg.data.n_observed
+    motors = None if r.motors is None else r.motors[index : index + 1]
+    return r.frames[index : index + 1], motors, cfg.data.n_observed
 
 
 @torch.no_grad()
@@ -94,7 +96,7 @@ def channel_grid(maps: np.ndarray, scales: np.ndarray, cols: int) -> np.ndarray:
     H, W = maps.shape[1:]
     blank = np.full((H, W, 3), 30, np.uint8)
     cells += [blank] * (-len(cells) % cols)
-    return viz.vstack([viz.hstack(cells[i:i + cols], gap=1) for i in range(0, len(cells), cols)], gap=1)
+    return viz.vstack([viz.hstack(cells[i : i + cols], gap=1) for i in range(0, len(cells), cols)], gap=1)
 
 
 def label(img: np.ndarray, texts: list[tuple[int, str]]) -> np.ndarray:
@@ -109,8 +111,9 @@ def label(img: np.ndarray, texts: list[tuple[int, str]]) -> np.ndarray:
     return np.asarray(canvas)
 
 
-def compose(truth: np.ndarray, preds: np.ndarray, maps: np.ndarray | None, n_observed: int,
-            scale: int = 0) -> list[np.ndarray]:
+def compose(
+    truth: np.ndarray, preds: np.ndarray, maps: np.ndarray | None, n_observed: int, scale: int = 0
+) -> list[np.ndarray]:
     """The animation frames (H', W', 3) uint8 of one rollout; preds[t] and maps[t] predict truth[t + 1].
 
     scale: pixel upscaling (0 picks one that makes the picture at least about 360 px tall).
@@ -132,14 +135,22 @@ def compose(truth: np.ndarray, preds: np.ndarray, maps: np.ndarray | None, n_obs
         bar[:, : max(1, round(body.shape[1] * (t + 1) / T1))] = BLIND_COLOUR if blind else OBSERVED_COLOUR
         img = np.concatenate([bar, body], axis=0)
         x_col = (grid[0].shape[1] + 3) * s if grid else 0
-        texts = ([(0, "field channels")] if maps is not None else []) + \
-            [(x_col, f"{'blind' if blind else 'observed'} {t + 1}/{T1}  pred / truth")]
+        texts = ([(0, "field channels")] if maps is not None else []) + [
+            (x_col, f"{'blind' if blind else 'observed'} {t + 1}/{T1}  pred / truth")
+        ]
         out.append(label(img, texts))
     return out
 
 
-def animate_model(model, frames: torch.Tensor, motors: torch.Tensor | None, n_observed: int, out: str | Path,
-                  fps: int = 10, scale: int = 0) -> Path:
+def animate_model(
+    model,
+    frames: torch.Tensor,
+    motors: torch.Tensor | None,
+    n_observed: int,
+    out: str | Path,
+    fps: int = 10,
+    scale: int = 0,
+) -> Path:
     """Roll `model` out on one sequence frames (1, T, 1, H, W) and write the animation to `out`."""
     truth, preds, maps = model_rollout(model, frames, motors, n_observed)
     return viz.write_animation(out, compose(truth, preds, maps, n_observed, scale), fps=fps)
@@ -168,8 +179,9 @@ def animate_rollouts(path: Path, out: str | Path, sequence: int = 0, fps: int = 
     return viz.write_animation(out, compose(*frames, scale=scale), fps=fps)
 
 
-def animate_run(run_dir: str | Path, out: str | Path, sequence: int = 0, fps: int = 10, scale: int = 0,
-                source: str = "auto") -> Path:
+def animate_run(
+    run_dir: str | Path, out: str | Path, sequence: int = 0, fps: int = 10, scale: int = 0, source: str = "auto"
+) -> Path:
     """A run directory: its checkpoint on a regenerated test sequence, else its rollouts.npz."""
     from .config import load_config
 
@@ -194,12 +206,17 @@ def animate_run(run_dir: str | Path, out: str | Path, sequence: int = 0, fps: in
 def add_arguments(parser) -> None:
     """The arguments of `nfwm animate`."""
     parser.add_argument("run_dir", nargs="?", default=None, help="a run directory (runs/<exp>/<world>/<model>/seed<k>)")
-    parser.add_argument("--pretrained", choices=PRETRAINED, default=None,
-                        help="use a shipped checkpoint instead of a run")
+    parser.add_argument(
+        "--pretrained", choices=PRETRAINED, default=None, help="use a shipped checkpoint instead of a run"
+    )
     parser.add_argument("--out", required=True, help="output file, .gif or .mp4")
     parser.add_argument("--sequence", type=int, default=0, help="which test sequence")
-    parser.add_argument("--source", choices=("auto", "checkpoint", "rollouts"), default="auto",
-                        help="a run's checkpoint (regenerating the test sequence) or its stored rollouts.npz")
+    parser.add_argument(
+        "--source",
+        choices=("auto", "checkpoint", "rollouts"),
+        default="auto",
+        help="a run's checkpoint (regenerating the test sequence) or its stored rollouts.npz",
+    )
     parser.add_argument("--fps", type=int, default=10)
     parser.add_argument("--scale", type=int, default=0, help="pixel upscaling (0: automatic)")
 
@@ -214,6 +231,8 @@ def main(args) -> int:
         path = animate_checkpoint(pretrained_path(args.pretrained), args.out, None, args.sequence, args.fps, args.scale)
     else:
         path = animate_run(args.run_dir, args.out, args.sequence, args.fps, args.scale, args.source)
-    print(f"wrote {path} (bar: blue while the model sees frames, red once it runs blind; "
-          f"prediction above truth, the field's channels beside them when its state is a stack of maps)")
+    print(
+        f"wrote {path} (bar: blue while the model sees frames, red once it runs blind; "
+        f"prediction above truth, the field's channels beside them when its state is a stack of maps)"
+    )
     return 0

@@ -51,8 +51,12 @@ WHAT_TO_DO = "delete it to train from scratch, or use another run directory"
 
 def save(path: str | Path, payload: dict) -> None:
     """Write a payload atomically: a reader sees the previous checkpoint or this one, whole."""
-    payload = {"format_version": FORMAT_VERSION, "nfwm_version": __version__, "torch_version": str(torch.__version__),
-               **payload}
+    payload = {
+        "format_version": FORMAT_VERSION,
+        "nfwm_version": __version__,
+        "torch_version": str(torch.__version__),
+        **payload,
+    }
     buf = io.BytesIO()
     torch.save(payload, buf)
     body = buf.getvalue()
@@ -74,8 +78,10 @@ def read(path: str | Path) -> dict:
         raise NfwmError(f"checkpoint {path} is corrupt or not an nfwm checkpoint (bad header): {WHAT_TO_DO}")
     version = int(parts[1])
     if version != FORMAT_VERSION:
-        raise NfwmError(f"checkpoint {path} has format version {version}, this nfwm reads version {FORMAT_VERSION}: "
-                        f"{WHAT_TO_DO}, or resume it with the nfwm that wrote it")
+        raise NfwmError(
+            f"checkpoint {path} has format version {version}, this nfwm reads version {FORMAT_VERSION}: "
+            f"{WHAT_TO_DO}, or resume it with the nfwm that wrote it"
+        )
     if sha256_bytes(body) != digest.decode("ascii", errors="replace"):
         raise NfwmError(f"checkpoint {path} is corrupt (its sha256 does not match; truncated or damaged): {WHAT_TO_DO}")
     try:
@@ -85,25 +91,38 @@ def read(path: str | Path) -> dict:
         why = f"it holds a {found.group(1)}, which is not plain data" if found else type(exc).__name__
         raise NfwmError(f"checkpoint {path} is corrupt (cannot be unpickled: {why}): {WHAT_TO_DO}") from None
     if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
-        raise NfwmError(f"checkpoint {path} is corrupt (its payload is not a version {FORMAT_VERSION} checkpoint): "
-                        f"{WHAT_TO_DO}")
+        raise NfwmError(
+            f"checkpoint {path} is corrupt (its payload is not a version {FORMAT_VERSION} checkpoint): {WHAT_TO_DO}"
+        )
     return payload
 
 
-def check_compatible(payload: dict, path: str | Path, *, model_name: str, hparams: dict, stages: list[str],
-                     config: dict, config_hash: str) -> None:
+def check_compatible(
+    payload: dict,
+    path: str | Path,
+    *,
+    model_name: str,
+    hparams: dict,
+    stages: list[str],
+    config: dict,
+    config_hash: str,
+) -> None:
     """Refuse a checkpoint written for another model or another config."""
     if payload["model_name"] != model_name or payload["model_hparams"] != hparams:
-        raise NfwmError(f"checkpoint {path} is of model {payload['model_name']!r} "
-                        f"with hparams {payload['model_hparams']}, "
-                        f"not {model_name!r} with {hparams}: {WHAT_TO_DO}")
+        raise NfwmError(
+            f"checkpoint {path} is of model {payload['model_name']!r} "
+            f"with hparams {payload['model_hparams']}, "
+            f"not {model_name!r} with {hparams}: {WHAT_TO_DO}"
+        )
     if list(payload["stages"]) != list(stages):
         raise NfwmError(f"checkpoint {path} has stages {payload['stages']}, this model trains {stages}: {WHAT_TO_DO}")
     if payload["config_hash"] != config_hash:
         changed = diff_keys(payload["config"], config)
-        raise NfwmError(f"checkpoint {path} was trained with another config "
-                        f"(differs in: {', '.join(changed) or 'unknown'}): "
-                        f"{WHAT_TO_DO}, or rerun with the config it was trained with")
+        raise NfwmError(
+            f"checkpoint {path} was trained with another config "
+            f"(differs in: {', '.join(changed) or 'unknown'}): "
+            f"{WHAT_TO_DO}, or rerun with the config it was trained with"
+        )
 
 
 def load_model(path: str | Path, device: str | torch.device = "cpu"):

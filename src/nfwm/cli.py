@@ -32,12 +32,18 @@ def cmd_preview(args) -> int:
     masks = rollout.masks.numpy()  # (E, T, K, H, W)
     images = []
     for t in range(steps):
-        rows = [viz.hstack([viz.upscale(viz.gray(frames[e, t]), args.scale),
-                            viz.upscale(viz.mask_image(masks[e, t]), args.scale)]) for e in range(args.episodes)]
+        rows = [
+            viz.hstack(
+                [viz.upscale(viz.gray(frames[e, t]), args.scale), viz.upscale(viz.mask_image(masks[e, t]), args.scale)]
+            )
+            for e in range(args.episodes)
+        ]
         images.append(viz.vstack(rows))
     path = viz.write_animation(args.out, images, fps=args.fps)
-    print(f"wrote {path} ({args.episodes} episodes x {steps} steps of {world.name}; left: frame, right: masks "
-          f"{', '.join(world.object_names)})")
+    print(
+        f"wrote {path} ({args.episodes} episodes x {steps} steps of {world.name}; left: frame, right: masks "
+        f"{', '.join(world.object_names)})"
+    )
     return 0
 
 
@@ -108,23 +114,34 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="run or resume one run (experiment x world x model x seed)")
     p.add_argument("--experiment", choices=("prediction", "catching"), default="prediction")
-    p.add_argument("--world", choices=WORLD_NAMES, default=None,
-                   help="prediction: ballistic or puck (default ballistic); catching: arm")
-    p.add_argument("--model", default="neural_field",
-                   help="neural_field, vae_lstm, conv_lstm (catching also: physics)")
+    p.add_argument(
+        "--world",
+        choices=WORLD_NAMES,
+        default=None,
+        help="prediction: ballistic or puck (default ballistic); catching: arm",
+    )
+    p.add_argument("--model", default="neural_field", help="neural_field, vae_lstm, conv_lstm (catching also: physics)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", default="quick", help="quick, paper, or the path of a TOML preset")
     p.add_argument("--runs", default="runs", help="root directory of the run directories")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value, e.g. --set train.lr=1e-3 (repeatable)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. --set train.lr=1e-3 (repeatable)",
+    )
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None)
     p.add_argument("--no-progress", action="store_true", help="no progress bar (logs still go to metrics.jsonl)")
     p.set_defaults(func=cmd_train)
 
     # The remaining commands live beside what they run; each module gives its arguments.
     for name, module, help_text in (
-        ("report", "nfwm.analysis.report",
-         "results.json, results_macros.tex, report.md and figures from a runs directory"),
+        (
+            "report",
+            "nfwm.analysis.report",
+            "results.json, results_macros.tex, report.md and figures from a runs directory",
+        ),
         ("reproduce", "nfwm.sweep", "run every experiment x model x seed of a preset, then the report"),
         ("animate", "nfwm.animate", "the field's channels, prediction and truth over a rollout, as GIF or MP4"),
     ):

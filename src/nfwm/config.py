@@ -150,6 +150,7 @@ SECTION_CLASSES = {"data": DataConfig, "train": TrainConfig, "model": ModelConfi
 # ---------------------------------------------------------------------------
 # Type checking of one value against a dataclass field.
 
+
 def _describe(value) -> str:
     return f"{type(value).__name__} {value!r}"
 
@@ -177,8 +178,11 @@ def _check_value(key: str, value, hint, source: str, finite: bool = False):
             raise NfwmError(f"{where}{key} must be a {'finite ' if finite else ''}number, got {_describe(value)}")
         return float(value)
     if hint is tuple:
-        if not isinstance(value, (list, tuple)) or not value or \
-                any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in value):
+        if (
+            not isinstance(value, (list, tuple))
+            or not value
+            or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in value)
+        ):
             raise NfwmError(f"{where}{key} must be a non-empty list of integers >= 1, got {_describe(value)}")
         return tuple(value)
     if hint is str:
@@ -205,8 +209,9 @@ def check_fields(cls, table: dict, prefix: str, source: str = "", allowed=None, 
     out = {}
     for key, value in table.items():
         if key not in allowed:
-            raise _unknown(f"{prefix}.{key}" if prefix else key, [f"{prefix}.{a}" if prefix else a for a in allowed],
-                           source)
+            raise _unknown(
+                f"{prefix}.{key}" if prefix else key, [f"{prefix}.{a}" if prefix else a for a in allowed], source
+            )
         out[key] = _check_value(f"{prefix}.{key}" if prefix else key, value, hints[key], source, finite)
     return out
 
@@ -228,8 +233,11 @@ def _check_layer(layer: dict, source: str) -> dict:
             raise _unknown(key, SECTIONS, source)
         if not isinstance(table, dict):
             raise NfwmError(f"{source}: {key} must be a table, got {_describe(table)}")
-        out[key] = copy.deepcopy(table) if key == "extra" else \
-            check_fields(SECTION_CLASSES[key], table, key, source, ["kwargs"] if key == "model" else None)
+        out[key] = (
+            copy.deepcopy(table)
+            if key == "extra"
+            else check_fields(SECTION_CLASSES[key], table, key, source, ["kwargs"] if key == "model" else None)
+        )
     return out
 
 
@@ -246,6 +254,7 @@ def _merge(base: dict, top: dict) -> dict:
 
 # ---------------------------------------------------------------------------
 # Construction and validation.
+
 
 def _check_min(key: str, value: int, minimum: int = 1) -> None:
     if value < minimum:
@@ -264,8 +273,10 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check_min("data.seq_len", d.seq_len, 2)
     _check_min("data.n_observed", d.n_observed)
     if d.n_observed >= d.seq_len:
-        raise NfwmError(f"data.n_observed={d.n_observed} is out of range: must be < data.seq_len ({d.seq_len}) "
-                        "so some steps are blind")
+        raise NfwmError(
+            f"data.n_observed={d.n_observed} is out of range: must be < data.seq_len ({d.seq_len}) "
+            "so some steps are blind"
+        )
     _check_min("train.steps", t.steps)
     _check_min("train.batch_size", t.batch_size)
     if t.batch_size > d.n_train:
@@ -280,8 +291,10 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check_min("train.horizon_start", t.horizon_start)
     _check_min("train.horizon_ramp_steps", t.horizon_ramp_steps, 0)
     if t.horizon_ramp_steps > 0 and t.horizon_start > cfg.blind_steps:
-        raise NfwmError(f"train.horizon_start={t.horizon_start} is out of range: must be <= the blind steps "
-                        f"(data.seq_len - data.n_observed = {cfg.blind_steps})")
+        raise NfwmError(
+            f"train.horizon_start={t.horizon_start} is out of range: must be <= the blind steps "
+            f"(data.seq_len - data.n_observed = {cfg.blind_steps})"
+        )
     _check_min("train.checkpoint_every", t.checkpoint_every, 0)
     _check_min("train.log_every", t.log_every)
     _check_min("train.eval_every", t.eval_every, 0)
@@ -303,6 +316,7 @@ def to_dict(cfg: RunConfig) -> dict:
 # ---------------------------------------------------------------------------
 # Presets and overrides.
 
+
 def shipped_presets() -> list[str]:
     """Names of the presets shipped with the package."""
     folder = resources.files("nfwm") / "configs"
@@ -322,8 +336,9 @@ def load_preset(name_or_path: str | Path) -> dict:
             data = Path(text).read_bytes()
     except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
         what = "no shipped preset" if is_name else "no preset file"
-        raise NfwmError(f"{what} {text!r}: use one of {', '.join(shipped_presets())} "
-                        "or the path of a .toml file") from None
+        raise NfwmError(
+            f"{what} {text!r}: use one of {', '.join(shipped_presets())} or the path of a .toml file"
+        ) from None
     try:
         return tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
@@ -369,22 +384,30 @@ def parse_override(text: str) -> dict:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         if re.search(r"[\s\"'\[\]{}=,]", raw):
-            raise NfwmError(f"override {text!r}: {raw!r} is not a TOML value; quote strings (key=\"text\")") from None
+            raise NfwmError(f'override {text!r}: {raw!r} is not a TOML value; quote strings (key="text")') from None
         value = raw  # a bare word, e.g. train.device=cuda
     for part in reversed(parts):
         value = {part: value}
     return value
 
 
-def resolve(preset: str | Path | dict, experiment: str, world: str, model: str, seed: int = 0,
-            overrides: typing.Sequence[str] = ()) -> RunConfig:
+def resolve(
+    preset: str | Path | dict,
+    experiment: str,
+    world: str,
+    model: str,
+    seed: int = 0,
+    overrides: typing.Sequence[str] = (),
+) -> RunConfig:
     """The RunConfig of one run: defaults <- preset layers <- overrides (see the module docstring)."""
     if experiment not in EXPERIMENTS:
         raise NfwmError(f"unknown experiment {experiment!r} (allowed: {', '.join(EXPERIMENTS)})")
     for what, value in (("world", world), ("model", model)):
         if not isinstance(value, str) or value in SECTIONS or not re.fullmatch(r"[A-Za-z0-9_\-]+", value):
-            raise NfwmError(f"{what}={value!r} is invalid: must be a name of letters, digits, _ or - "
-                            f"other than {', '.join(SECTIONS)}")
+            raise NfwmError(
+                f"{what}={value!r} is invalid: must be a name of letters, digits, _ or - "
+                f"other than {', '.join(SECTIONS)}"
+            )
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise NfwmError(f"seed={seed!r} is invalid: must be an integer >= 0")
     if isinstance(preset, dict):
@@ -410,10 +433,13 @@ def resolve(preset: str | Path | dict, experiment: str, world: str, model: str, 
     for text in overrides:
         layer = parse_override(text)
         root, value = next(iter(layer.items()))
-        if root in ("experiment", "world", "seed", "preset") or \
-                (root == "model" and (not isinstance(value, dict) or "name" in value)):
-            raise NfwmError(f"override {text!r}: the experiment, world, model and seed are chosen by their own "
-                            f"arguments, not by overrides (overrides set data.*, train.*, model.kwargs.*, extra.*)")
+        if root in ("experiment", "world", "seed", "preset") or (
+            root == "model" and (not isinstance(value, dict) or "name" in value)
+        ):
+            raise NfwmError(
+                f"override {text!r}: the experiment, world, model and seed are chosen by their own "
+                f"arguments, not by overrides (overrides set data.*, train.*, model.kwargs.*, extra.*)"
+            )
         merged = _merge(merged, _check_layer(layer, f"override {text!r}"))
 
     merged["model"] = {"name": model, **merged.get("model", {})}
@@ -423,6 +449,7 @@ def resolve(preset: str | Path | dict, experiment: str, world: str, model: str, 
 
 # ---------------------------------------------------------------------------
 # TOML output, hashing and files.
+
 
 def _check_writable(value, key: str) -> None:
     """A one-line NfwmError naming the first value under `key` that TOML cannot hold (None, an object, a date)."""

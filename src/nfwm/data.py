@@ -102,8 +102,15 @@ def _serialize(key: dict, rollout: Rollout) -> bytes:
     torch.save({"states": rollout.states, "motors": rollout.motors}, payload)
     payload = payload.getvalue()
     outer = io.BytesIO()
-    torch.save({"format_version": FORMAT_VERSION, "key": key,
-                "sha256": hashlib.sha256(payload).hexdigest(), "payload": payload}, outer)
+    torch.save(
+        {
+            "format_version": FORMAT_VERSION,
+            "key": key,
+            "sha256": hashlib.sha256(payload).hexdigest(),
+            "payload": payload,
+        },
+        outer,
+    )
     return outer.getvalue()
 
 
@@ -125,8 +132,9 @@ def _deserialize(path: Path, key: dict, world: World) -> Rollout | None:
         return None
 
 
-def load_or_generate(world: World, n: int, steps: int, seed: int, actions: str | None = None,
-                     cache_dir: str | os.PathLike | None = None) -> Rollout:
+def load_or_generate(
+    world: World, n: int, steps: int, seed: int, actions: str | None = None, cache_dir: str | os.PathLike | None = None
+) -> Rollout:
     """`generate`, through an on-disk cache (cache_dir=None uses $NFWM_CACHE or ~/.cache/nfwm).
 
     Only named action sources ("babbling" or None) are cacheable; a callable is simulated
@@ -145,8 +153,9 @@ def load_or_generate(world: World, n: int, steps: int, seed: int, actions: str |
     return rollout
 
 
-def dataset(world_name: str, n: int, steps: int, seed: int, world_params: dict | None = None,
-            cache_dir=None) -> tuple[World, Rollout]:
+def dataset(
+    world_name: str, n: int, steps: int, seed: int, world_params: dict | None = None, cache_dir=None
+) -> tuple[World, Rollout]:
     """The world and its dataset by name; the arm babbles."""
     world = make_world(world_name, **(world_params or {}))
     actions = "babbling" if world.action_dim else None

@@ -41,7 +41,8 @@ class NfwmEnv(gym.Env):
         else:
             # The arm's EPH commands: C in [0, 1], R in [-1, 1].
             self.action_space = spaces.Box(
-                np.array([0, -1, 0, -1], np.float32), np.array([1, 1, 1, 1], np.float32), dtype=np.float32)
+                np.array([0, -1, 0, -1], np.float32), np.array([1, 1, 1, 1], np.float32), dtype=np.float32
+            )
         self._state: torch.Tensor | None = None
 
     def _obs(self) -> np.ndarray:
@@ -69,8 +70,9 @@ class NfwmEnv(gym.Env):
         else:
             action = np.asarray(action, dtype=np.float32)
             if action.shape != (self.world.action_dim,) or not np.isfinite(action).all():
-                raise ValueError(f"action must be a finite array of shape ({self.world.action_dim},), "
-                                 f"got shape {action.shape}")
+                raise ValueError(
+                    f"action must be a finite array of shape ({self.world.action_dim},), got shape {action.shape}"
+                )
             act = torch.as_tensor(action).reshape(1, self.world.action_dim)
         caught_before = self.world.caught(self._state)
         self._state = self.world.step(self._state, act)
@@ -92,8 +94,12 @@ def register_envs() -> None:
     """Register the three envs with Gymnasium (idempotent; also run on `import nfwm.envs`)."""
     for env_id, world in ENV_IDS.items():
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="nfwm.envs:NfwmEnv", kwargs={"world": world},
-                         max_episode_steps=EPISODE_STEPS[world])
+            gym.register(
+                id=env_id,
+                entry_point="nfwm.envs:NfwmEnv",
+                kwargs={"world": world},
+                max_episode_steps=EPISODE_STEPS[world],
+            )
 
 
 register_envs()

@@ -42,8 +42,9 @@ def atomic_write(path: str | os.PathLike, data: bytes) -> None:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise NfwmError(f"no space left to write {path}: free some disk space and rerun "
-                            "(the previous file is intact)") from exc
+            raise NfwmError(
+                f"no space left to write {path}: free some disk space and rerun (the previous file is intact)"
+            ) from exc
         raise
     # Make the rename itself durable.
     with contextlib.suppress(OSError):
@@ -96,8 +97,10 @@ def append_jsonl(path: str | os.PathLike, record: dict) -> None:
             f.flush()
     except OSError as exc:
         if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise NfwmError(f"no space left to write {path} (a log line): free some disk space and rerun "
-                            "(the last checkpoint is intact)") from exc
+            raise NfwmError(
+                f"no space left to write {path} (a log line): free some disk space and rerun "
+                "(the last checkpoint is intact)"
+            ) from exc
         raise
 
 

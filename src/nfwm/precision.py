@@ -10,12 +10,12 @@ from .io import NfwmError
 
 
 def resolve_device(name: str) -> torch.device:
-    """"auto" -> CUDA when available, else the CPU; "cuda" without CUDA is an error."""
+    """ "auto" -> CUDA when available, else the CPU; "cuda" without CUDA is an error."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda":
         if not torch.cuda.is_available():
-            raise NfwmError("train.device=\"cuda\" but torch sees no CUDA device: use train.device=auto or cpu")
+            raise NfwmError('train.device="cuda" but torch sees no CUDA device: use train.device=auto or cpu')
         return torch.device("cuda")
     if name == "cpu":
         return torch.device("cpu")

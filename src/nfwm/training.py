@@ -68,12 +68,15 @@ class TrainingInterrupted(Exception):
         self.stage = stage
         self.step = step
         name = signal.Signals(signum).name
-        super().__init__(f"{name}: training stopped at stage {stage!r} step {step}, checkpoint {checkpoint_path}; "
-                         f"rerun the same command to resume")
+        super().__init__(
+            f"{name}: training stopped at stage {stage!r} step {step}, checkpoint {checkpoint_path}; "
+            f"rerun the same command to resume"
+        )
 
 
 # ---------------------------------------------------------------------------
 # Small pure pieces: seeds, schedules, the minibatch order.
+
 
 def _run_precision(name: str, device: torch.device, resumed: dict | None, checkpoint_path: Path) -> str:
     """The precision a run trains in: train.precision resolved when it begins (`resumed` None); on
@@ -83,8 +86,11 @@ def _run_precision(name: str, device: torch.device, resumed: dict | None, checkp
         return resolve_precision(name, device)
     precision = resumed.get("precision", "float32")
     if precision == "bfloat16" and device.type == "cpu" and not _precision.cpu_has_amx():
-        warnings.warn(f"{checkpoint_path} began in bfloat16, which this CPU has no AMX for: it goes on in bfloat16, "
-                      f"emulated and several times slower (docs/training.md, \"Precision\")", stacklevel=4)
+        warnings.warn(
+            f"{checkpoint_path} began in bfloat16, which this CPU has no AMX for: it goes on in bfloat16, "
+            f'emulated and several times slower (docs/training.md, "Precision")',
+            stacklevel=4,
+        )
     return precision
 
 
@@ -126,7 +132,7 @@ class BatchSampler:
         if self.pos + self.batch_size > self.n:
             self.perm = torch.randperm(self.n, generator=self.generator)
             self.pos = 0
-        idx = self.perm[self.pos: self.pos + self.batch_size]  # (B,)
+        idx = self.perm[self.pos : self.pos + self.batch_size]  # (B,)
         self.pos += self.batch_size
         return idx
 
@@ -141,13 +147,18 @@ class BatchSampler:
 # ---------------------------------------------------------------------------
 # Global RNG states (dropout, VAE sampling) travel with the checkpoint.
 
+
 def _rng_state() -> dict:
     np_state = np.random.get_state(legacy=False)
     return {
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else None,
-        "numpy": {"key": np_state["state"]["key"].tolist(), "pos": int(np_state["state"]["pos"]),
-                  "has_gauss": int(np_state["has_gauss"]), "gauss": float(np_state["gauss"])},
+        "numpy": {
+            "key": np_state["state"]["key"].tolist(),
+            "pos": int(np_state["state"]["pos"]),
+            "has_gauss": int(np_state["has_gauss"]),
+            "gauss": float(np_state["gauss"]),
+        },
         "python": random.getstate(),
     }
 
@@ -170,6 +181,7 @@ def _seed_everything(seed: int) -> None:
 
 # ---------------------------------------------------------------------------
 # Signals.
+
 
 class _SignalGuard:
     """Record SIGINT / SIGTERM / SIGUSR2 for the loop to act on after the current step."""
@@ -199,21 +211,26 @@ class _SignalGuard:
 # ---------------------------------------------------------------------------
 # The loop.
 
+
 def _training_arrays(train_data, cfg: RunConfig):
     frames = getattr(train_data, "frames", None)
     motors = getattr(train_data, "motors", None)
     if not isinstance(frames, torch.Tensor) or frames.ndim != 5 or not frames.is_floating_point():
-        raise NfwmError(f"train_data.frames must be a float tensor (N, T, C, H, W), got "
-                        f"{getattr(frames, 'shape', type(frames).__name__)}")
+        raise NfwmError(
+            f"train_data.frames must be a float tensor (N, T, C, H, W), got "
+            f"{getattr(frames, 'shape', type(frames).__name__)}"
+        )
     N, T = frames.shape[:2]
     if T < cfg.data.seq_len:
-        raise NfwmError(f"train_data has {T} frames per sequence but data.seq_len={cfg.data.seq_len}: "
-                        "regenerate the data")
+        raise NfwmError(
+            f"train_data has {T} frames per sequence but data.seq_len={cfg.data.seq_len}: regenerate the data"
+        )
     if N < cfg.train.batch_size:
         raise NfwmError(f"train_data has {N} sequences, fewer than train.batch_size={cfg.train.batch_size}")
     if motors is not None and (not isinstance(motors, torch.Tensor) or motors.ndim != 3 or motors.shape[:2] != (N, T)):
-        raise NfwmError(f"train_data.motors must be None or a tensor ({N}, {T}, M), "
-                        f"got {getattr(motors, 'shape', motors)}")
+        raise NfwmError(
+            f"train_data.motors must be None or a tensor ({N}, {T}, M), got {getattr(motors, 'shape', motors)}"
+        )
     frames = frames[:, : cfg.data.seq_len]  # (N, T, C, H, W)
     motors = None if motors is None else motors[:, : cfg.data.seq_len]  # (N, T, M)
     return frames, motors
@@ -249,9 +266,13 @@ def _truncate_metrics(path: Path, stage_index: int, step: int) -> None:
     """Keep the lines up to the checkpoint: the steps after it are trained (and logged) again."""
     if not path.exists():
         return
-    keep = [r for r in read_jsonl(path)
-            if isinstance(r.get("stage_index"), int) and isinstance(r.get("step"), int)
-            and (r["stage_index"], r["step"]) <= (stage_index, step)]
+    keep = [
+        r
+        for r in read_jsonl(path)
+        if isinstance(r.get("stage_index"), int)
+        and isinstance(r.get("step"), int)
+        and (r["stage_index"], r["step"]) <= (stage_index, step)
+    ]
     atomic_write_jsonl(path, keep)
 
 
@@ -268,8 +289,10 @@ def _evaluate(eval_fn: EvalFn, model: torch.nn.Module, device: torch.device) -> 
             model.train()
     if not isinstance(out, dict):
         raise NfwmError(f"eval_fn must return a dict of numbers, got {type(out).__name__}")
-    return {str(k): (float(v) if isinstance(v, (int, float, torch.Tensor, np.floating, np.integer)) else v)
-            for k, v in out.items()}
+    return {
+        str(k): (float(v) if isinstance(v, (int, float, torch.Tensor, np.floating, np.integer)) else v)
+        for k, v in out.items()
+    }
 
 
 def _take_locks(stack: contextlib.ExitStack, run_dirs) -> None:
@@ -280,23 +303,52 @@ def _take_locks(stack: contextlib.ExitStack, run_dirs) -> None:
             raise NfwmError(f"another process is training in {d}: wait for it, or use another run directory")
 
 
-def _checkpoint_payload(identity: dict, frame_shape, motor_dim: int, cfg_dict: dict, cfg_hash: str, *,
-                        stage_index: int, stage: str, step: int, complete: bool, model_state: dict,
-                        optimizer_state: dict, sampler_state: dict, log_accum: dict, wall_s: float,
-                        stage_wall_s: float, summary: dict) -> dict:
+def _checkpoint_payload(
+    identity: dict,
+    frame_shape,
+    motor_dim: int,
+    cfg_dict: dict,
+    cfg_hash: str,
+    *,
+    stage_index: int,
+    stage: str,
+    step: int,
+    complete: bool,
+    model_state: dict,
+    optimizer_state: dict,
+    sampler_state: dict,
+    log_accum: dict,
+    wall_s: float,
+    stage_wall_s: float,
+    summary: dict,
+) -> dict:
     """A run's checkpoint.pt payload (the format nfwm.checkpoint documents), as fit resumes from it."""
     return {
-        "model_name": identity["model_name"], "model_hparams": identity["hparams"], "stages": identity["stages"],
-        "frame_shape": list(frame_shape), "motor_dim": motor_dim, "config": cfg_dict, "config_hash": cfg_hash,
-        "stage_index": stage_index, "stage": stage, "step": step, "complete": complete,
-        "model_state": model_state, "optimizer_state": optimizer_state, "sampler_state": sampler_state,
-        "rng": _rng_state(), "log_accum": log_accum, "wall_s": wall_s, "stage_wall_s": stage_wall_s,
+        "model_name": identity["model_name"],
+        "model_hparams": identity["hparams"],
+        "stages": identity["stages"],
+        "frame_shape": list(frame_shape),
+        "motor_dim": motor_dim,
+        "config": cfg_dict,
+        "config_hash": cfg_hash,
+        "stage_index": stage_index,
+        "stage": stage,
+        "step": step,
+        "complete": complete,
+        "model_state": model_state,
+        "optimizer_state": optimizer_state,
+        "sampler_state": sampler_state,
+        "rng": _rng_state(),
+        "log_accum": log_accum,
+        "wall_s": wall_s,
+        "stage_wall_s": stage_wall_s,
         "summary": summary,
     }
 
 
 def _plain_hparams(hparams) -> dict:
     """The model's hparams, checked to be plain values a checkpoint can record and compare."""
+
     def check(value, key):
         if isinstance(value, dict):
             for k, v in value.items():
@@ -305,17 +357,27 @@ def _plain_hparams(hparams) -> dict:
             for i, v in enumerate(value):
                 check(v, f"{key}[{i}]")
         elif value is not None and not isinstance(value, (bool, int, float, str)):
-            raise NfwmError(f"model.hparams{key} is a {type(value).__name__}: hparams must hold only numbers, strings, "
-                            f"booleans, None, lists and dicts")
+            raise NfwmError(
+                f"model.hparams{key} is a {type(value).__name__}: hparams must hold only numbers, strings, "
+                f"booleans, None, lists and dicts"
+            )
+
     if not isinstance(hparams, dict):
-        raise NfwmError(f"model.hparams must be a dict of the constructor's keyword arguments, "
-                        f"got {type(hparams).__name__}")
+        raise NfwmError(
+            f"model.hparams must be a dict of the constructor's keyword arguments, got {type(hparams).__name__}"
+        )
     check(hparams, "")
     return dict(hparams)
 
 
-def fit(model: torch.nn.Module, cfg: RunConfig, run_dir: str | Path, train_data,
-        eval_fn: EvalFn | None = None, progress: bool = True) -> dict:
+def fit(
+    model: torch.nn.Module,
+    cfg: RunConfig,
+    run_dir: str | Path,
+    train_data,
+    eval_fn: EvalFn | None = None,
+    progress: bool = True,
+) -> dict:
     """Train every stage of `model` (resuming from run_dir/checkpoint.pt); returns the final logs.
 
     Returns {"stages": {stage: {"final_loss", "steps", "wall_s", "eval"}}, "wall_s", "resumed",
@@ -356,8 +418,23 @@ def fit(model: torch.nn.Module, cfg: RunConfig, run_dir: str | Path, train_data,
         frames = frames.to(device)  # (N, T, C, H, W)
         motors = None if motors is None else motors.to(device)  # (N, T, M)
         with _SignalGuard() as guard:
-            summary = _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, progress,
-                             ckpt_path, metrics_path, identity, cfg_dict, cfg_hash)
+            summary = _train(
+                model,
+                cfg,
+                stages,
+                frames,
+                motors,
+                device,
+                state,
+                guard,
+                eval_fn,
+                progress,
+                ckpt_path,
+                metrics_path,
+                identity,
+                cfg_dict,
+                cfg_hash,
+            )
             if guard.pending is not None:  # arrived after the last step: the checkpoint is complete
                 raise TrainingInterrupted(guard.pending, ckpt_path, stages[-1], t.steps)
     return {**summary, "resumed": state is not None}
@@ -379,14 +456,20 @@ def _optimizer_step(model, opt, params, stage, x, m, n_obs, device, precision, t
     return loss_v, norm_v, logs
 
 
-def _diverged(loss_v: float, norm_v: float, stage: str, step: int, t: TrainConfig, ckpt_path: Path,
-              saved_at) -> NfwmError:
+def _diverged(
+    loss_v: float, norm_v: float, stage: str, step: int, t: TrainConfig, ckpt_path: Path, saved_at
+) -> NfwmError:
     """The one-line error of a diverged step: what was not finite, what is kept, what to change."""
     what = f"loss is {loss_v}" if not math.isfinite(loss_v) else f"gradient norm is {norm_v}"
-    kept = (f"the last good checkpoint {ckpt_path} (stage {saved_at[0]!r} step {saved_at[1]}) is kept"
-            if saved_at is not None else "no checkpoint had been written yet")
-    return NfwmError(f"training diverged: the {what} at stage {stage!r} step {step}; {kept}; "
-                     f"lower train.lr (now {t.lr:g}){' or set train.grad_clip' if t.grad_clip == 0 else ''} and rerun")
+    kept = (
+        f"the last good checkpoint {ckpt_path} (stage {saved_at[0]!r} step {saved_at[1]}) is kept"
+        if saved_at is not None
+        else "no checkpoint had been written yet"
+    )
+    return NfwmError(
+        f"training diverged: the {what} at stage {stage!r} step {step}; {kept}; "
+        f"lower train.lr (now {t.lr:g}){' or set train.grad_clip' if t.grad_clip == 0 else ''} and rerun"
+    )
 
 
 def _begin_stage(model, stage: str, si: int, n_sequences: int, cfg: RunConfig, state: dict | None):
@@ -405,8 +488,23 @@ def _begin_stage(model, stage: str, si: int, n_sequences: int, cfg: RunConfig, s
     return params, opt, sampler, state["step"], _Accum(state["log_accum"]), state["stage_wall_s"]
 
 
-def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, progress,
-           ckpt_path, metrics_path, identity, cfg_dict, cfg_hash) -> dict:
+def _train(
+    model,
+    cfg,
+    stages,
+    frames,
+    motors,
+    device,
+    state,
+    guard,
+    eval_fn,
+    progress,
+    ckpt_path,
+    metrics_path,
+    identity,
+    cfg_dict,
+    cfg_hash,
+) -> dict:
     t, n_obs = cfg.train, cfg.data.n_observed
     summary = dict(state["summary"]) if state else {"stages": {}, "wall_s": 0.0, "complete": False, "eval": None}
     precision = summary["precision"] = _run_precision(t.precision, device, summary if state else None, ckpt_path)
@@ -424,9 +522,15 @@ def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, pr
         flags = {p: p.requires_grad for p in model.parameters()}
         for p in model.parameters():
             p.requires_grad_(id(p) in ids)
-        bar = tqdm(total=t.steps, initial=step, desc=f"{cfg.model.name}/{stage} [{si + 1}/{len(stages)}]"
-                   + (" bf16" if precision == "bfloat16" else ""),
-                   disable=not progress, dynamic_ncols=True, mininterval=0.5, leave=True)
+        bar = tqdm(
+            total=t.steps,
+            initial=step,
+            desc=f"{cfg.model.name}/{stage} [{si + 1}/{len(stages)}]" + (" bf16" if precision == "bfloat16" else ""),
+            disable=not progress,
+            dynamic_ncols=True,
+            mininterval=0.5,
+            leave=True,
+        )
         tic = time.perf_counter()
         try:
             while step < t.steps:
@@ -447,31 +551,61 @@ def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, pr
                 if step % t.log_every == 0 or step == t.steps or eval_now:
                     toc = time.perf_counter()
                     wall, stage_wall, tic = wall + toc - tic, stage_wall + toc - tic, toc
-                    record = {"stage": stage, "stage_index": si, "step": step, **accum.means(), "lr": lr,
-                              "horizon": horizon, "wall_s": round(wall, 3), "time": round(time.time(), 3)}
+                    record = {
+                        "stage": stage,
+                        "stage_index": si,
+                        "step": step,
+                        **accum.means(),
+                        "lr": lr,
+                        "horizon": horizon,
+                        "wall_s": round(wall, 3),
+                        "time": round(time.time(), 3),
+                    }
                     accum = _Accum()
                     if eval_now:
                         last_eval = record["eval"] = _evaluate(eval_fn, model, device)
                     append_jsonl(metrics_path, record)
                     bar.set_postfix(loss=f"{record['loss']:.3e}", h=horizon, refresh=False)
-                    summary["stages"][stage] = {"final_loss": record["loss"], "steps": step, "wall_s": stage_wall,
-                                                "eval": last_eval}
+                    summary["stages"][stage] = {
+                        "final_loss": record["loss"],
+                        "steps": step,
+                        "wall_s": stage_wall,
+                        "eval": last_eval,
+                    }
                 bar.update(1)
 
-                if step == t.steps or (t.checkpoint_every > 0 and step % t.checkpoint_every == 0) \
-                        or guard.pending is not None:
+                if (
+                    step == t.steps
+                    or (t.checkpoint_every > 0 and step % t.checkpoint_every == 0)
+                    or guard.pending is not None
+                ):
                     toc = time.perf_counter()
                     wall, stage_wall, tic = wall + toc - tic, stage_wall + toc - tic, toc
                     complete = si == len(stages) - 1 and step == t.steps
                     if step == t.steps:
                         summary["stages"][stage]["wall_s"] = stage_wall
                         summary.update(wall_s=wall, complete=complete, eval=last_eval or summary["eval"])
-                    checkpoint.save(ckpt_path, _checkpoint_payload(
-                        identity, frames.shape[2:], 0 if motors is None else motors.shape[-1], cfg_dict, cfg_hash,
-                        stage_index=si, stage=stage, step=step, complete=complete,
-                        model_state={k: v.detach().cpu() for k, v in model.state_dict().items()},
-                        optimizer_state=opt.state_dict(), sampler_state=sampler.state_dict(),
-                        log_accum=accum.state(), wall_s=wall, stage_wall_s=stage_wall, summary=summary))
+                    checkpoint.save(
+                        ckpt_path,
+                        _checkpoint_payload(
+                            identity,
+                            frames.shape[2:],
+                            0 if motors is None else motors.shape[-1],
+                            cfg_dict,
+                            cfg_hash,
+                            stage_index=si,
+                            stage=stage,
+                            step=step,
+                            complete=complete,
+                            model_state={k: v.detach().cpu() for k, v in model.state_dict().items()},
+                            optimizer_state=opt.state_dict(),
+                            sampler_state=sampler.state_dict(),
+                            log_accum=accum.state(),
+                            wall_s=wall,
+                            stage_wall_s=stage_wall,
+                            summary=summary,
+                        ),
+                    )
                     saved_at = (stage, step)
                     if guard.pending is not None and not complete:
                         raise TrainingInterrupted(guard.pending, ckpt_path, stage, step)

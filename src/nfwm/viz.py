@@ -81,7 +81,8 @@ def write_animation(path: str | Path, frames: list[np.ndarray], fps: int = 10) -
             data = iio.imwrite("<bytes>", np.stack(frames), extension=".mp4", fps=fps)
         except Exception as exc:
             detail = str(exc) or type(exc).__name__
-            raise NfwmError(f"cannot write {path} ({detail}): install imageio-ffmpeg (pip install 'nfwm[viz]') "
-                            "or write a .gif") from exc
+            raise NfwmError(
+                f"cannot write {path} ({detail}): install imageio-ffmpeg (pip install 'nfwm[viz]') or write a .gif"
+            ) from exc
     atomic_write(path, data)
     return path

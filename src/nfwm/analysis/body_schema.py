@@ -61,16 +61,20 @@ def load_rollouts(run_dir: str | Path, steps: str = "all") -> dict:
     with np.load(path) as z:
         lacking = [k for k in REQUIRED if k not in z.files]
         if lacking:
-            raise NfwmError(f"{path} lacks {', '.join(lacking)} (has {', '.join(z.files)}): "
-                            f"body-schema analysis needs a neural-field catching run's rollouts")
+            raise NfwmError(
+                f"{path} lacks {', '.join(lacking)} (has {', '.join(z.files)}): "
+                f"body-schema analysis needs a neural-field catching run's rollouts"
+            )
         preds, motor = z["preds"].astype(np.float64), z["motor_channels"].astype(np.float64)
         masks, frames, n_obs = z["masks"].astype(bool), z["frames"].astype(np.float64), int(z["n_observed"])
     k, Tp = preds.shape[:2]  # preds (k, T-1, H, W)
     if motor.shape[:2] != (k, Tp) or motor.shape[2] != len(MOTOR_CHANNELS) or motor.shape[3:] != preds.shape[2:]:
         raise NfwmError(f"{path}: motor_channels {motor.shape} must be (k, T-1, 4, H, W) beside preds {preds.shape}")
     if masks.shape[:3] != (k, Tp + 1, 2) or frames.shape[:2] != (k, Tp + 1):
-        raise NfwmError(f"{path}: masks {masks.shape} and frames {frames.shape} must have T = {Tp + 1} steps, "
-                        f"2 objects (arm, ball), one more step than preds {preds.shape}")
+        raise NfwmError(
+            f"{path}: masks {masks.shape} and frames {frames.shape} must have T = {Tp + 1} steps, "
+            f"2 objects (arm, ball), one more step than preds {preds.shape}"
+        )
     # preds[:, t] predicts frames[:, t + 1]: score it against that frame's masks.
     t0 = n_obs - 1 if steps == "blind" else 0
     idx = np.arange(t0, Tp)  # (S,) kept indices t of preds
@@ -112,9 +116,17 @@ def figure_maps(r: dict) -> dict:
     if score.max() <= 0:
         raise NfwmError("no stored frame shows the arm and the ball apart: nothing to draw for Fig. 6")
     i = int(np.argmax(score))
-    return {"maps": r["motor"][i], "recon": r["recon"][i], "frame": r["frame"][i], "arm": r["arm"][i],
-            "ball": r["ball"][i], "sequence": int(r["seq"][i]), "step": int(r["step"][i]),
-            "blind": bool(r["step"][i] >= r["n_observed"] - 1), "channels": list(MOTOR_CHANNELS)}
+    return {
+        "maps": r["motor"][i],
+        "recon": r["recon"][i],
+        "frame": r["frame"][i],
+        "arm": r["arm"][i],
+        "ball": r["ball"][i],
+        "sequence": int(r["seq"][i]),
+        "step": int(r["step"][i]),
+        "blind": bool(r["step"][i] >= r["n_observed"] - 1),
+        "channels": list(MOTOR_CHANNELS),
+    }
 
 
 def world_model_loss(run_dir: Path) -> float | None:
@@ -157,8 +169,9 @@ def analyse(runs_dir: str | Path, steps: str = "all", model: str = MODEL) -> dic
         values = [per_seed[s][ch] for s in seeds]
         out[ch] = {"selectivity": stats.summary(values), "vs_one": stats.wilcoxon_greater_than_one(values)}
     with_loss = [s for s in seeds if per_seed[s]["loss"] is not None]
-    out["loss_correlation"] = stats.spearman([per_seed[s]["loss"] for s in with_loss],
-                                             [per_seed[s]["overall"] for s in with_loss])
+    out["loss_correlation"] = stats.spearman(
+        [per_seed[s]["loss"] for s in with_loss], [per_seed[s]["overall"] for s in with_loss]
+    )
     out.update(seeds=per_seed, missing=missing, steps=steps, n_seeds=len(seeds), figure=None)
     finite = [s for s in seeds if np.isfinite(per_seed[s]["overall"])]
     if finite:

@@ -90,16 +90,33 @@ def compare(better, worse, n_boot: int, lower_is_better: bool) -> dict:
     a, b = (np.negative(better), np.negative(worse)) if lower_is_better else (np.asarray(better), np.asarray(worse))
     if len(a) == 0 or len(b) == 0:
         nan = float("nan")
-        return {"probability_of_improvement": nan, "poi_ci": [nan, nan], "median_difference": nan,
-                "median_difference_ci": [nan, nan], "U": nan, "p": nan, "n": [len(a), len(b)]}
+        return {
+            "probability_of_improvement": nan,
+            "poi_ci": [nan, nan],
+            "median_difference": nan,
+            "median_difference_ci": [nan, nan],
+            "U": nan,
+            "p": nan,
+            "n": [len(a), len(b)],
+        }
     poi = stats.bootstrap_ci([a, b], stats.probability_of_improvement, n_boot=n_boot, seed=BOOT_SEED)
     # The difference in the measure's own units: better - worse (negative for a lower loss).
-    diff = stats.bootstrap_ci([np.asarray(better, float), np.asarray(worse, float)],
-                              lambda x, y: float(np.median(x) - np.median(y)), n_boot=n_boot, seed=BOOT_SEED)
+    diff = stats.bootstrap_ci(
+        [np.asarray(better, float), np.asarray(worse, float)],
+        lambda x, y: float(np.median(x) - np.median(y)),
+        n_boot=n_boot,
+        seed=BOOT_SEED,
+    )
     mw = stats.mann_whitney(better, worse)
-    return {"probability_of_improvement": poi["estimate"], "poi_ci": [poi["low"], poi["high"]],
-            "median_difference": diff["estimate"], "median_difference_ci": [diff["low"], diff["high"]],
-            "U": mw["U"], "p": mw["p"], "n": [len(a), len(b)]}
+    return {
+        "probability_of_improvement": poi["estimate"],
+        "poi_ci": [poi["low"], poi["high"]],
+        "median_difference": diff["estimate"],
+        "median_difference_ci": [diff["low"], diff["high"]],
+        "U": mw["U"],
+        "p": mw["p"],
+        "n": [len(a), len(b)],
+    }
 
 
 def pooled_displacements(run_dirs: dict[int, Path]) -> tuple[np.ndarray, list[str]]:
@@ -177,20 +194,25 @@ def prediction(metrics_by: dict, n_boot: int, values: dict) -> tuple[dict, dict]
             values[f"prediction/{world}/{model}"] = v
             res[world][model] = {"pred_loss": stats.summary(list(v.values()))}
             beats = [bool(m.get("beats_references")) for m in ms.values() if "beats_references" in m]
-            beyond[world]["models"][model] = {**describe(list(v.values()), n_boot),
-                                              "references": reference_medians(ms, "references."),
-                                              "beats_references": [sum(beats), len(beats)]}
+            beyond[world]["models"][model] = {
+                **describe(list(v.values()), n_boot),
+                "references": reference_medians(ms, "references."),
+                "beats_references": [sum(beats), len(beats)],
+            }
             ratio_by_seed = per_seed(ms, "vae_reconstruction.ratio")
             if ratio_by_seed:  # a VAE: how sharp its reconstructions of the held-out frames are
                 beyond[world].setdefault("vae_reconstruction", {})[model] = {
-                    **stats.summary(list(ratio_by_seed.values())), "mse": seed_median(ms, "vae_reconstruction.mse"),
-                    "empty_frame_mse": seed_median(ms, "vae_reconstruction.empty_frame_mse")}
+                    **stats.summary(list(ratio_by_seed.values())),
+                    "mse": seed_median(ms, "vae_reconstruction.mse"),
+                    "empty_frame_mse": seed_median(ms, "vae_reconstruction.empty_frame_mse"),
+                }
         nf, vae = (list(values[f"prediction/{world}/{m}"].values()) for m in ("neural_field", "vae_lstm"))
         res[world]["nf_vs_vae"] = stats.mann_whitney(nf, vae)
         for other in models_of(metrics_by, "prediction", world):
             if other != "neural_field":
                 beyond[world]["comparisons"][f"neural_field_vs_{other}"] = compare(
-                    nf, list(values[f"prediction/{world}/{other}"].values()), n_boot, lower_is_better=True)
+                    nf, list(values[f"prediction/{world}/{other}"].values()), n_boot, lower_is_better=True
+                )
     return res, beyond
 
 
@@ -207,8 +229,9 @@ def failure(metrics_by: dict, dirs_by: dict, notes: list[str]) -> tuple[dict, di
             fm = metrics.failure_modes(d, threshold_px=metrics.TELEPORT_THRESHOLD_PX)
             beyond.setdefault(world, {})[model] = fm
             if world == "ballistic":
-                fail[model] = {k: fm[k] for k in ("mean", "median", "max", "p95", "teleport_rate_frame",
-                                                  "teleport_rate_sequence")}
+                fail[model] = {
+                    k: fm[k] for k in ("mean", "median", "max", "p95", "teleport_rate_frame", "teleport_rate_sequence")
+                }
                 seq_max[model] = sequence_max(d)
     fail["max_ratio"] = ratio(fail["vae_lstm"]["max"], fail["neural_field"]["max"])
     fail["threshold_px"] = metrics.TELEPORT_THRESHOLD_PX
@@ -236,7 +259,8 @@ def catching(metrics_by: dict, n_boot: int, values: dict, notes: list[str]) -> t
         if not model.startswith("physics"):  # the arm world model's held-out blind MSE beside its trivial references
             beyond["world_models"][model] = {
                 **describe(list(per_seed(ms, "world_model.test_blind_mse").values()), n_boot),
-                "references": reference_medians(ms, "world_model.references.")}
+                "references": reference_medians(ms, "world_model.references."),
+            }
     transfer(rates, n_boot, catch, beyond["models"])
     beyond["diagnostics"] = catching_diagnostics(metrics_by)
     catch["nf_vs_vae"] = stats.mann_whitney(rates["neural_field"], rates["vae_lstm"])
@@ -244,7 +268,8 @@ def catching(metrics_by: dict, n_boot: int, values: dict, notes: list[str]) -> t
     for other in rates:
         if other != "neural_field":
             beyond["comparisons"][f"neural_field_vs_{other}"] = compare(
-                rates["neural_field"], rates[other], n_boot, lower_is_better=False)
+                rates["neural_field"], rates[other], n_boot, lower_is_better=False
+            )
     catch["n_episodes"] = n_episodes(metrics_by, notes)
     return catch, beyond
 
@@ -256,28 +281,39 @@ def transfer(rates: dict[str, list[float]], n_boot: int, catch: dict, beyond_mod
     for model in rates:
         if not model.startswith("physics"):
             catch[model]["transfer_efficiency"] = stats.transfer_efficiency(rates[model], rates["physics"])
-            ci = (stats.bootstrap_ci([rates[model], rates["physics"]], stats.transfer_efficiency, n_boot=n_boot,
-                                     seed=BOOT_SEED) if rates[model] and rates["physics"] else nan)
+            ci = (
+                stats.bootstrap_ci(
+                    [rates[model], rates["physics"]], stats.transfer_efficiency, n_boot=n_boot, seed=BOOT_SEED
+                )
+                if rates[model] and rates["physics"]
+                else nan
+            )
             beyond_models[model]["transfer_efficiency"] = catch[model]["transfer_efficiency"]
             beyond_models[model]["transfer_efficiency_ci"] = [ci["low"], ci["high"]]
 
 
 def n_episodes(metrics_by: dict, notes: list[str]) -> int | None:
     """The number of evaluation episodes every catching run shares, else None and a note."""
-    episodes = sorted({int(m["n_episodes"]) for m in
-                       (mm for (e, _, _), by in metrics_by.items() if e == "catching" for mm in by.values())
-                       if isinstance(m.get("n_episodes"), (int, float))})
+    episodes = sorted(
+        {
+            int(m["n_episodes"])
+            for m in (mm for (e, _, _), by in metrics_by.items() if e == "catching" for mm in by.values())
+            if isinstance(m.get("n_episodes"), (int, float))
+        }
+    )
     if len(episodes) > 1:
-        notes.append(f"catching runs evaluated different numbers of episodes ({episodes}): "
-                     "numEpisodesPerSeed left missing")
+        notes.append(
+            f"catching runs evaluated different numbers of episodes ({episodes}): numEpisodesPerSeed left missing"
+        )
     return episodes[0] if len(episodes) == 1 else None
 
 
 # --------------------------------------------------------------------------- Experiment 3
 
 
-def body_schema(runs_dir: Path, metrics_by: dict, n_boot: int, values: dict,
-                notes: list[str]) -> tuple[dict, dict, dict]:
+def body_schema(
+    runs_dir: Path, metrics_by: dict, n_boot: int, values: dict, notes: list[str]
+) -> tuple[dict, dict, dict]:
     """Experiment 3: (the paper's body-schema results, the selectivities beyond the paper,
     analysis.body_schema.analyse's whole dict)."""
     bs = schema.analyse(runs_dir)
@@ -326,8 +362,13 @@ def missing_runs(runs: list[Run], metrics_by: dict, seeds: list[int] | None) -> 
             if not done and not all_seeds:
                 out.append(f"{e}/{w}/{m}: no run")
             for s in (s for s in all_seeds if s not in done):
-                why = ("metrics.json unreadable" if s in unreadable else
-                       "started, not finished" if s in started else "no run")
+                why = (
+                    "metrics.json unreadable"
+                    if s in unreadable
+                    else "started, not finished"
+                    if s in started
+                    else "no run"
+                )
                 out.append(f"{run_key(e, w, m, s)}: {why}")
     for r in runs:  # runs of groups beyond the paper that did not finish
         if not r.finished and r.model not in EXPECTED.get((r.experiment, r.world), ()):

@@ -35,14 +35,21 @@ from . import body_schema
 from .macros import MOTOR_CHANNELS
 from .runs import LABELS, ROLLOUTS_FILE, lookup, npz_has, read_metrics, runs_of
 
-COLOURS = {"neural_field": "#2ca02c", "vae_lstm": "#ff7f0e", "vae_lstm_pixel": "#d62728", "conv_lstm": "#1f77b4",
-           "physics": "0.35", "physics_predictor": "0.6"}
+COLOURS = {
+    "neural_field": "#2ca02c",
+    "vae_lstm": "#ff7f0e",
+    "vae_lstm_pixel": "#d62728",
+    "conv_lstm": "#1f77b4",
+    "physics": "0.35",
+    "physics_predictor": "0.6",
+}
 TRUTH = "0.55"
 PAPER_MODELS = ("neural_field", "vae_lstm")
 BEYOND_MODELS = ("vae_lstm_pixel", "conv_lstm")
 """World models beyond the paper's two, drawn beside them where their runs exist."""
-SIGNED = LinearSegmentedColormap.from_list("nfwm_signed",
-                                           [(0.0, 160 / 255, 80 / 255), (1, 1, 1), (1.0, 140 / 255, 0.0)])
+SIGNED = LinearSegmentedColormap.from_list(
+    "nfwm_signed", [(0.0, 160 / 255, 80 / 255), (1, 1, 1), (1.0, 140 / 255, 0.0)]
+)
 """Green for negative, white for zero, orange for positive (the paper's Fig. 6 and viz.signed)."""
 
 
@@ -84,8 +91,9 @@ def common_seed(by_model: dict[str, dict[int, Path]]) -> int:
     return min(common) if common else min(next(iter(by_model.values())))
 
 
-def common_seed_rollouts(by_model: dict[str, dict[int, Path]], keys, notes, figure: str,
-                         none: str) -> tuple[int, dict[str, dict[str, np.ndarray]]]:
+def common_seed_rollouts(
+    by_model: dict[str, dict[int, Path]], keys, notes, figure: str, none: str
+) -> tuple[int, dict[str, dict[str, np.ndarray]]]:
     """(seed, {model: {key: array}}) of the rollouts.npz of the common seed, for the models that have it.
 
     No runs at all raise MissingRuns(f"{figure}: {none}"); paper models without runs are noted.
@@ -143,8 +151,13 @@ def fig_trajectories(runs_dir, out_dir, notes: list | None = None, n_columns: in
     centroid path (the paper's two models and those beyond it that have runs; one seed: the lowest
     that every model drawn has)."""
     by = runs_of(runs_dir, "prediction", "ballistic", PAPER_MODELS + BEYOND_MODELS, need=ROLLOUTS_FILE)
-    seed, data = common_seed_rollouts(by, ("pred_centroids", "positions", "frames", "n_observed"), notes,
-                                      "fig2_trajectories", "no finished ballistic prediction run with rollouts.npz")
+    seed, data = common_seed_rollouts(
+        by,
+        ("pred_centroids", "positions", "frames", "n_observed"),
+        notes,
+        "fig2_trajectories",
+        "no finished ballistic prediction run with rollouts.npz",
+    )
     first = next(iter(data.values()))
     H, W = first["frames"].shape[-2:]
     n_obs = int(first["n_observed"])
@@ -180,8 +193,13 @@ def fig_arm_prediction(runs_dir, out_dir, notes: list | None = None, n_blind_col
     by = runs_of(runs_dir, "catching", "arm", PAPER_MODELS + BEYOND_MODELS, need=ROLLOUTS_FILE)
     by = {m: {s: d for s, d in dirs.items() if npz_has(d / ROLLOUTS_FILE, "preds")} for m, dirs in by.items()}
     by = {m: dirs for m, dirs in by.items() if dirs}
-    seed, rows = common_seed_rollouts(by, ("frames", "preds", "n_observed"), notes, "fig3_arm_prediction",
-                                      "no finished catching world-model run with predictions in rollouts.npz")
+    seed, rows = common_seed_rollouts(
+        by,
+        ("frames", "preds", "n_observed"),
+        notes,
+        "fig3_arm_prediction",
+        "no finished catching world-model run with predictions in rollouts.npz",
+    )
     first = next(iter(rows.values()))
     frames, n_obs = first["frames"][0], int(first["n_observed"])  # (T, H, W)
     T = len(frames)
@@ -227,25 +245,37 @@ def fig_policy_learning(runs_dir, out_dir, notes: list | None = None) -> list[Pa
         if cs:
             curves[m] = cs
     if not curves:
-        raise MissingRuns("fig4_policy_learning: no finished catching run with a policy curve "
-                          "(metrics.json policy.curve)")
+        raise MissingRuns(
+            "fig4_policy_learning: no finished catching run with a policy curve (metrics.json policy.curve)"
+        )
     note_absent(notes, "fig4_policy_learning", PAPER_MODELS + ("physics",), curves)
     fig = new_figure(4.2, 3.0, layout="constrained")
     ax = fig.add_subplot(1, 1, 1)
     right = ax.twinx()
     for m, cs in curves.items():
         ls = ":" if m == "physics" else "-"
-        value = [(np.asarray(c["step"]), np.asarray([np.nan if v is None else v for v in c["catch_value"]], float))
-                 for c in cs]
+        value = [
+            (np.asarray(c["step"]), np.asarray([np.nan if v is None else v for v in c["catch_value"]], float))
+            for c in cs
+        ]
         x, v = curves_on_common_steps(value)
         band(right, x, v, COLOURS[m], f"{LABELS[m]} (value)", linestyle=ls)
         real = [(np.asarray(c["eval_step"]), np.asarray(c["real_catch_rate"], float)) for c in cs]
         xe, r = curves_on_common_steps(real)
         with _quiet():
             med, lo, hi = np.nanmedian(r, 0), *np.nanpercentile(r, [25, 75], axis=0)
-        ax.errorbar(xe, med, yerr=[med - lo, hi - med], fmt="o" if m != "physics" else "s", color=COLOURS[m],
-                    mfc="none" if m == "physics" else COLOURS[m], ms=4, capsize=2, lw=1,
-                    label=f"{LABELS[m]} (real, n={len(cs)})")
+        ax.errorbar(
+            xe,
+            med,
+            yerr=[med - lo, hi - med],
+            fmt="o" if m != "physics" else "s",
+            color=COLOURS[m],
+            mfc="none" if m == "physics" else COLOURS[m],
+            ms=4,
+            capsize=2,
+            lw=1,
+            label=f"{LABELS[m]} (real, n={len(cs)})",
+        )
     ax.set_xlabel("policy training step")
     ax.set_ylabel("real catch rate (points)")
     right.set_ylabel("catch-predictor value (lines)")
@@ -315,8 +345,10 @@ def fig_body_schema(runs_dir, out_dir, notes: list | None = None, maps: dict | N
     axes = fig.subplots(3, 2, squeeze=False)
     ball = maps["ball"].astype(float)
     panels = [("true frame", maps["frame"], "gray"), ("prediction", maps["recon"], "gray")]
-    panels += [(f"{ch.replace('_', ' ')}  (sel. {maps['selectivity'][ch]:.2f})", maps["maps"][i], SIGNED)
-               for i, ch in enumerate(MOTOR_CHANNELS)]
+    panels += [
+        (f"{ch.replace('_', ' ')}  (sel. {maps['selectivity'][ch]:.2f})", maps["maps"][i], SIGNED)
+        for i, ch in enumerate(MOTOR_CHANNELS)
+    ]
     for ax, (title, img, cmap) in zip(axes.flat, panels):
         if cmap == "gray":
             ax.imshow(img, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
@@ -325,14 +357,16 @@ def fig_body_schema(runs_dir, out_dir, notes: list | None = None, maps: dict | N
             lim = float(np.abs(img).max()) or 1.0
             ax.imshow(img, cmap=cmap, vmin=-lim, vmax=lim, interpolation="nearest")
         if ball.any():  # white on the gray frames, black on the signed maps' white background
-            ax.contour(ball, levels=[0.5], colors=["w" if cmap == "gray" else "k"], linewidths=0.8,
-                       linestyles=["dotted"])
+            ax.contour(
+                ball, levels=[0.5], colors=["w" if cmap == "gray" else "k"], linewidths=0.8, linestyles=["dotted"]
+            )
         ax.set_title(title, fontsize=7)
         ax.set_xticks([])
         ax.set_yticks([])
     phase = "blind" if maps["blind"] else "observed"
-    fig.suptitle(f"Seed {maps['seed']}, sequence {maps['sequence']}, frame {maps['step'] + 1} ({phase}); "
-                 f"ball dotted", fontsize=7)
+    fig.suptitle(
+        f"Seed {maps['seed']}, sequence {maps['sequence']}, frame {maps['step'] + 1} ({phase}); ball dotted", fontsize=7
+    )
     return save(fig, out_dir, "fig6_body_schema")
 
 
@@ -342,9 +376,8 @@ def fig_body_schema(runs_dir, out_dir, notes: list | None = None, maps: dict | N
 def per_step_references(frames: np.ndarray, n_obs: int) -> dict[str, np.ndarray]:
     """MSE per blind step of the empty frame and of the last observed frame held, frames (k, T, H, W)."""
     blind = frames[:, n_obs:].astype(np.float64)  # (k, T - n_obs, H, W)
-    last = frames[:, n_obs - 1: n_obs].astype(np.float64)
-    return {"empty frame": (blind ** 2).mean(axis=(0, 2, 3)),
-            "last observed": ((blind - last) ** 2).mean(axis=(0, 2, 3))}
+    last = frames[:, n_obs - 1 : n_obs].astype(np.float64)
+    return {"empty frame": (blind**2).mean(axis=(0, 2, 3)), "last observed": ((blind - last) ** 2).mean(axis=(0, 2, 3))}
 
 
 def horizon_curves(experiment: str, world: str, dirs: dict[int, Path]) -> list[np.ndarray]:
@@ -360,7 +393,7 @@ def horizon_curves(experiment: str, world: str, dirs: dict[int, Path]) -> list[n
             with np.load(d / ROLLOUTS_FILE) as z:
                 if "preds" in z.files:
                     n = int(z["n_observed"])
-                    err = (z["preds"][:, n - 1:].astype(np.float64) - z["frames"][:, n:]) ** 2  # (k, T - n, H, W)
+                    err = (z["preds"][:, n - 1 :].astype(np.float64) - z["frames"][:, n:]) ** 2  # (k, T - n, H, W)
                     out.append(err.mean(axis=(0, 2, 3)))
     return out
 
@@ -413,8 +446,7 @@ FIGURES = {
 }
 
 
-def write_figures(runs_dir, out_dir, notes: list | None = None,
-                  body_schema_maps: dict | None = None) -> list[Path]:
+def write_figures(runs_dir, out_dir, notes: list | None = None, body_schema_maps: dict | None = None) -> list[Path]:
     """Every figure whose runs exist, as PDF and PNG under out_dir; returns the files written.
 
     A figure without runs is skipped: its note goes to `notes` (if given) and to stderr.

@@ -157,12 +157,19 @@ class MacroSpec:
     """The comment heading the macro sits under in results_macros.tex."""
 
 
-STAT_SUFFIXES = (("Median", "median"), ("Mean", "mean"), ("Std", "std"), ("IQRLow", "iqr_low"),
-                 ("IQRHigh", "iqr_high"))
-STAT_WORDS = {"median": "median", "mean": "mean", "std": "std (ddof=0)", "iqr_low": "25th percentile",
-              "iqr_high": "75th percentile"}
-MODELS = {"NF": ("neural_field", "neural field"), "VAE": ("vae_lstm", "VAE-LSTM"),
-          "Physics": ("physics", "physics baseline")}
+STAT_SUFFIXES = (("Median", "median"), ("Mean", "mean"), ("Std", "std"), ("IQRLow", "iqr_low"), ("IQRHigh", "iqr_high"))
+STAT_WORDS = {
+    "median": "median",
+    "mean": "mean",
+    "std": "std (ddof=0)",
+    "iqr_low": "25th percentile",
+    "iqr_high": "75th percentile",
+}
+MODELS = {
+    "NF": ("neural_field", "neural field"),
+    "VAE": ("vae_lstm", "VAE-LSTM"),
+    "Physics": ("physics", "physics baseline"),
+}
 
 
 Row = tuple[str, str, str, str]
@@ -181,18 +188,27 @@ def summary_stats(fmt: str, suffixes=STAT_SUFFIXES) -> list[tuple[str, str, str,
 
 def p_rows(name: str, key: str, scope: str, words: str = "its two-sided p") -> list[Row]:
     """The raw p-value (name + "P") and the p as written in the text (name + "PFormatted"), both at key."""
-    return [(f"{name}P", "p_value", key, f"{scope}: {words}"),
-            (f"{name}PFormatted", "p", key, f"{scope}: its p as written in the text")]
+    return [
+        (f"{name}P", "p_value", key, f"{scope}: {words}"),
+        (f"{name}PFormatted", "p", key, f"{scope}: its p as written in the text"),
+    ]
 
 
-CATCH_STATS = (("Median", "percent", "median", "median"), ("MedianRaw", "rate", "median", "median (raw fraction)"),
-               ("IQRLow", "percent", "iqr_low", "25th percentile"),
-               ("IQRHigh", "percent", "iqr_high", "75th percentile"),
-               ("Mean", "percent", "mean", "mean"), ("Std", "percent", "std", "std (ddof=0)"))
+CATCH_STATS = (
+    ("Median", "percent", "median", "median"),
+    ("MedianRaw", "rate", "median", "median (raw fraction)"),
+    ("IQRLow", "percent", "iqr_low", "25th percentile"),
+    ("IQRHigh", "percent", "iqr_high", "75th percentile"),
+    ("Mean", "percent", "mean", "mean"),
+    ("Std", "percent", "std", "std (ddof=0)"),
+)
 """stat_rows' stats of a catch rate: its summary in percent, the median also as a raw fraction."""
-DISPLACEMENT_STATS = (("MeanDisp", "displacement", "mean", "mean"), ("MedianDisp", "displacement", "median", "median"),
-                      ("MaxDisp", "displacement", "max", "max"),
-                      ("PNinetyFiveDisp", "displacement", "p95", "95th percentile"))
+DISPLACEMENT_STATS = (
+    ("MeanDisp", "displacement", "mean", "mean"),
+    ("MedianDisp", "displacement", "median", "median"),
+    ("MaxDisp", "displacement", "max", "max"),
+    ("PNinetyFiveDisp", "displacement", "p95", "95th percentile"),
+)
 """stat_rows' stats of the centroid displacement per blind step."""
 
 
@@ -201,12 +217,23 @@ def prediction_rows(task: str) -> list[Row]:
     rows = []
     for tag in ("NF", "VAE"):
         model, label = MODELS[tag]
-        rows += stat_rows(f"{task}{tag}PredLoss", f"{task}.{model}.pred_loss",
-                          f"{task}: {label} blind prediction MSE over seeds", summary_stats("loss"))
-        rows.append((f"{task}{tag}PredLossMedianSci", "sci", f"{task}.{model}.pred_loss.median",
-                     f"{task}: {label} blind prediction MSE over seeds, median (scientific)"))
-    rows.append((f"{task}TestU", "U", f"{task}.nf_vs_vae.U",
-                 f"{task}: Mann-Whitney U of neural field vs VAE-LSTM losses"))
+        rows += stat_rows(
+            f"{task}{tag}PredLoss",
+            f"{task}.{model}.pred_loss",
+            f"{task}: {label} blind prediction MSE over seeds",
+            summary_stats("loss"),
+        )
+        rows.append(
+            (
+                f"{task}{tag}PredLossMedianSci",
+                "sci",
+                f"{task}.{model}.pred_loss.median",
+                f"{task}: {label} blind prediction MSE over seeds, median (scientific)",
+            )
+        )
+    rows.append(
+        (f"{task}TestU", "U", f"{task}.nf_vs_vae.U", f"{task}: Mann-Whitney U of neural field vs VAE-LSTM losses")
+    )
     return rows + p_rows(f"{task}Test", f"{task}.nf_vs_vae.p", task)
 
 
@@ -215,11 +242,21 @@ def catching_rows() -> list[Row]:
     rows = []
     for tag in ("NF", "VAE", "Physics"):
         model, label = MODELS[tag]
-        rows += stat_rows(f"dpmc{tag}Catch", f"catching.{model}.catch_rate",
-                          f"catching: {label} real-physics catch rate over seeds", CATCH_STATS)
+        rows += stat_rows(
+            f"dpmc{tag}Catch",
+            f"catching.{model}.catch_rate",
+            f"catching: {label} real-physics catch rate over seeds",
+            CATCH_STATS,
+        )
     for other, key, label in (("VAE", "nf_vs_vae", "VAE-LSTM"), ("Physics", "nf_vs_physics", "physics baseline")):
-        rows.append((f"dpmcNFvs{other}TestU", "U", f"catching.{key}.U",
-                     f"catching: Mann-Whitney U of neural field vs {label} catch rates"))
+        rows.append(
+            (
+                f"dpmcNFvs{other}TestU",
+                "U",
+                f"catching.{key}.U",
+                f"catching: Mann-Whitney U of neural field vs {label} catch rates",
+            )
+        )
         rows += p_rows(f"dpmcNFvs{other}Test", f"catching.{key}.p", "catching")
     return rows
 
@@ -231,21 +268,39 @@ def camel(channel: str) -> str:
 
 def body_schema_rows() -> list[Row]:
     """Experiment 3: overall and per-channel selectivity over seeds, the Wilcoxon tests, the loss correlation."""
-    rows = stat_rows("bodySchemaSelectivity", "body_schema.selectivity",
-                     "body schema: overall selectivity per seed (mean of the 4 motor channels)",
-                     summary_stats("selectivity"))
-    rows += [("bodySchemaNumSeeds", "count", "body_schema.selectivity.n", "body schema: number of seeds"),
-             ("bodySchemaTestW", "W", "body_schema.vs_one.W", "body schema: Wilcoxon W+ of overall selectivity - 1")]
+    rows = stat_rows(
+        "bodySchemaSelectivity",
+        "body_schema.selectivity",
+        "body schema: overall selectivity per seed (mean of the 4 motor channels)",
+        summary_stats("selectivity"),
+    )
+    rows += [
+        ("bodySchemaNumSeeds", "count", "body_schema.selectivity.n", "body schema: number of seeds"),
+        ("bodySchemaTestW", "W", "body_schema.vs_one.W", "body schema: Wilcoxon W+ of overall selectivity - 1"),
+    ]
     rows += p_rows("bodySchemaTest", "body_schema.vs_one.p", "body schema", "its one-sided (greater) exact p")
     for channel in MOTOR_CHANNELS:
-        rows += stat_rows(f"bodySchema{camel(channel)}Selectivity", f"body_schema.{channel}.selectivity",
-                          f"body schema: {channel} channel selectivity over seeds",
-                          summary_stats("selectivity", STAT_SUFFIXES[:3]))
+        rows += stat_rows(
+            f"bodySchema{camel(channel)}Selectivity",
+            f"body_schema.{channel}.selectivity",
+            f"body schema: {channel} channel selectivity over seeds",
+            summary_stats("selectivity", STAT_SUFFIXES[:3]),
+        )
     for channel in MOTOR_CHANNELS:
-        rows += p_rows(f"bodySchema{camel(channel)}Test", f"body_schema.{channel}.vs_one.p", "body schema",
-                       f"one-sided exact Wilcoxon p of {channel} selectivity > 1")
-    rows.append(("bodySchemaLossCorrelationRho", "rho", "body_schema.loss_correlation.rho",
-                 "body schema: Spearman rho of world-model loss vs overall selectivity over seeds"))
+        rows += p_rows(
+            f"bodySchema{camel(channel)}Test",
+            f"body_schema.{channel}.vs_one.p",
+            "body schema",
+            f"one-sided exact Wilcoxon p of {channel} selectivity > 1",
+        )
+    rows.append(
+        (
+            "bodySchemaLossCorrelationRho",
+            "rho",
+            "body_schema.loss_correlation.rho",
+            "body schema: Spearman rho of world-model loss vs overall selectivity over seeds",
+        )
+    )
     return rows + p_rows("bodySchemaLossCorrelation", "body_schema.loss_correlation.p", "body schema")
 
 
@@ -254,35 +309,69 @@ def failure_rows() -> list[Row]:
     rows = []
     for tag in ("NF", "VAE"):
         model, label = MODELS[tag]
-        rows += stat_rows(f"failure{tag}", f"failure.{model}", f"failure: {label} centroid displacement per blind "
-                          "step, pixels, pooled over seeds and sequences", DISPLACEMENT_STATS)
-        rows += [(f"failure{tag}TeleportRate", "percent", f"failure.{model}.teleport_rate_frame",
-                  f"failure: {label} fraction of blind steps over the threshold"),
-                 (f"failure{tag}SeqTeleportRate", "percent", f"failure.{model}.teleport_rate_sequence",
-                  f"failure: {label} fraction of sequences with any step over the threshold")]
+        rows += stat_rows(
+            f"failure{tag}",
+            f"failure.{model}",
+            f"failure: {label} centroid displacement per blind step, pixels, pooled over seeds and sequences",
+            DISPLACEMENT_STATS,
+        )
+        rows += [
+            (
+                f"failure{tag}TeleportRate",
+                "percent",
+                f"failure.{model}.teleport_rate_frame",
+                f"failure: {label} fraction of blind steps over the threshold",
+            ),
+            (
+                f"failure{tag}SeqTeleportRate",
+                "percent",
+                f"failure.{model}.teleport_rate_sequence",
+                f"failure: {label} fraction of sequences with any step over the threshold",
+            ),
+        ]
     rows += [
-        ("failureMaxDispRatio", "ratio", "failure.max_ratio",
-         "failure: VAE-LSTM max displacement / neural field max displacement"),
+        (
+            "failureMaxDispRatio",
+            "ratio",
+            "failure.max_ratio",
+            "failure: VAE-LSTM max displacement / neural field max displacement",
+        ),
         ("failureThreshold", "ratio", "failure.threshold_px", "failure: teleport threshold, pixels"),
-        ("failureTestU", "U", "failure.test.U", "failure: Mann-Whitney U of VAE-LSTM vs neural field per-sequence "
-         "max displacement (the paper does not name the samples)"),
+        (
+            "failureTestU",
+            "U",
+            "failure.test.U",
+            "failure: Mann-Whitney U of VAE-LSTM vs neural field per-sequence "
+            "max displacement (the paper does not name the samples)",
+        ),
     ]
     return rows + p_rows("failureTest", "failure.test.p", "failure")
 
 
 def build_sections() -> list[tuple[str, list[Row]]]:
     """The paper's file as (section title, [(name, fmt, key, description)]) in its order."""
-    derived = [(f"dpmc{tag}TransferEfficiency", "percent", f"catching.{MODELS[tag][0]}.transfer_efficiency",
-                f"catching: median {MODELS[tag][1]} catch rate / median physics-baseline catch rate")
-               for tag in ("NF", "VAE")]
-    sizes = [("numSeeds", "count", "n_seeds", "seeds per model and experiment"),
-             ("numEpisodesPerSeed", "count", "catching.n_episodes",
-              "real-physics evaluation episodes per catching policy")]
-    return [("Ballistic Prediction Task", prediction_rows("ballistic")),
-            ("Puck Prediction Task", prediction_rows("puck")),
-            ("DPMC Controller Task", catching_rows()), ("Derived Metrics", derived),
-            ("Body Schema Selectivity (Experiment 4)", body_schema_rows()),
-            ("Failure Mode Analysis (Prediction Discontinuity)", failure_rows()), ("Sample Sizes", sizes)]
+    derived = [
+        (
+            f"dpmc{tag}TransferEfficiency",
+            "percent",
+            f"catching.{MODELS[tag][0]}.transfer_efficiency",
+            f"catching: median {MODELS[tag][1]} catch rate / median physics-baseline catch rate",
+        )
+        for tag in ("NF", "VAE")
+    ]
+    sizes = [
+        ("numSeeds", "count", "n_seeds", "seeds per model and experiment"),
+        ("numEpisodesPerSeed", "count", "catching.n_episodes", "real-physics evaluation episodes per catching policy"),
+    ]
+    return [
+        ("Ballistic Prediction Task", prediction_rows("ballistic")),
+        ("Puck Prediction Task", prediction_rows("puck")),
+        ("DPMC Controller Task", catching_rows()),
+        ("Derived Metrics", derived),
+        ("Body Schema Selectivity (Experiment 4)", body_schema_rows()),
+        ("Failure Mode Analysis (Prediction Discontinuity)", failure_rows()),
+        ("Sample Sizes", sizes),
+    ]
 
 
 SECTIONS: list[tuple[str, list[str]]] = []

@@ -77,10 +77,7 @@ def trivial_references(frames, n_observed: int) -> dict:
         raise ValueError(f"n_observed must be in [1, {T - 1}] for {T} frames, got {n_observed}")
     blind = frames[:, n_observed:]  # (B, T - n_obs, ...)
     last = frames[:, n_observed - 1 : n_observed]  # (B, 1, ...), broadcast over the blind steps
-    return {
-        "empty_frame": float(np.mean(blind**2)),
-        "last_observed": float(np.mean((blind - last) ** 2)),
-    }
+    return {"empty_frame": float(np.mean(blind**2)), "last_observed": float(np.mean((blind - last) ** 2))}
 
 
 # --------------------------------------------------------------------------- centroids

@@ -61,8 +61,10 @@ def analyse(runs_dir: str | Path, n_boot: int = N_BOOT, seeds: list[int] | None 
     runs = find_runs(runs_dir)
     metrics_by, dirs_by, notes = load_finished(runs)
     values: dict[str, dict[int, float]] = {}  # "prediction/ballistic/neural_field" -> {seed: value}
-    beyond: dict = {"bootstrap": {"n_boot": n_boot, "seed": BOOT_SEED, "level": 0.95},
-                    "training_precision": training_precisions(metrics_by)}
+    beyond: dict = {
+        "bootstrap": {"n_boot": n_boot, "seed": BOOT_SEED, "level": 0.95},
+        "training_precision": training_precisions(metrics_by),
+    }
     res, by_world = experiments.prediction(metrics_by, n_boot, values)
     beyond.update(by_world)
     res["failure"], beyond["failure"] = experiments.failure(metrics_by, dirs_by, notes)
@@ -74,13 +76,28 @@ def analyse(runs_dir: str | Path, n_boot: int = N_BOOT, seeds: list[int] | None 
     results = paper_results(res)
     findings = judge(results, bs)
     return {
-        "results": results, "beyond_paper": beyond, "findings": findings, "spatial": judge_spatial(beyond),
+        "results": results,
+        "beyond_paper": beyond,
+        "findings": findings,
+        "spatial": judge_spatial(beyond),
         "per_seed": {k: {str(s): v for s, v in by.items()} for k, by in values.items()},
         "body_schema_seeds": {str(s): {k: v for k, v in d.items()} for s, d in bs["seeds"].items()},
-        "runs": [{"experiment": r.experiment, "world": r.world, "model": r.model, "seed": r.seed,
-                  "path": str(r.path.relative_to(runs_dir)), "finished": r.finished} for r in runs],
-        "missing": {"runs": missing_runs, "notes": notes,
-                    "macros": [n for n, v in macros.values_from_results(results).items() if macros.is_missing(v)]},
+        "runs": [
+            {
+                "experiment": r.experiment,
+                "world": r.world,
+                "model": r.model,
+                "seed": r.seed,
+                "path": str(r.path.relative_to(runs_dir)),
+                "finished": r.finished,
+            }
+            for r in runs
+        ],
+        "missing": {
+            "runs": missing_runs,
+            "notes": notes,
+            "macros": [n for n, v in macros.values_from_results(results).items() if macros.is_missing(v)],
+        },
         "figure6": bs["figure"],
     }
 
@@ -115,35 +132,53 @@ def judge(results: dict, bs: dict) -> list[dict]:
     out = []
 
     def add(claim, paper, ours, ok: bool | None, note=""):
-        out.append({"claim": claim, "paper": paper, "ours": ours, "note": note,
-                    "status": "not measured" if ok is None else ("reproduced" if ok else "not reproduced")})
+        out.append(
+            {
+                "claim": claim,
+                "paper": paper,
+                "ours": ours,
+                "note": note,
+                "status": "not measured" if ok is None else ("reproduced" if ok else "not reproduced"),
+            }
+        )
 
     nf, vae = get("ballistic.neural_field.pred_loss.median"), get("ballistic.vae_lstm.pred_loss.median")
     p = get("ballistic.nf_vs_vae.p")
-    add("Ballistic: the neural field's prediction loss is lower than the VAE-LSTM's (medians over seeds)",
-        "{} vs {}, {}".format(*pp("ballisticNFPredLossMedianSci", "ballisticVAEPredLossMedianSci",
-                                  "ballisticTestPFormatted")),
+    add(
+        "Ballistic: the neural field's prediction loss is lower than the VAE-LSTM's (medians over seeds)",
+        "{} vs {}, {}".format(
+            *pp("ballisticNFPredLossMedianSci", "ballisticVAEPredLossMedianSci", "ballisticTestPFormatted")
+        ),
         f"{num(nf, 'sci')} vs {num(vae, 'sci')}, {num(p, 'p')}",
-        None if not (finite(nf) and finite(vae)) else nf < vae)
+        None if not (finite(nf) and finite(vae)) else nf < vae,
+    )
 
     nf_t, vae_t = get("failure.neural_field.teleport_rate_sequence"), get("failure.vae_lstm.teleport_rate_sequence")
-    add("Ballistic: the neural field never teleports (jumps > 3 px) and the VAE-LSTM does (sequence rates)",
+    add(
+        "Ballistic: the neural field never teleports (jumps > 3 px) and the VAE-LSTM does (sequence rates)",
         "{} vs {}".format(*pp("failureNFSeqTeleportRate", "failureVAESeqTeleportRate")),
         f"{num(nf_t, 'percent')} vs {num(vae_t, 'percent')}",
         None if not (finite(nf_t) and finite(vae_t)) else (nf_t == 0 and vae_t > 0),
         f"max displacement {num(get('failure.neural_field.max'), 'displacement')} vs "
-        f"{num(get('failure.vae_lstm.max'), 'displacement')} px")
+        f"{num(get('failure.vae_lstm.max'), 'displacement')} px",
+    )
 
     nf_c, vae_c = get("catching.neural_field.catch_rate.median"), get("catching.vae_lstm.catch_rate.median")
-    add("Catching: the neural field's policy catches more balls than the VAE-LSTM's (median real catch rate)",
+    add(
+        "Catching: the neural field's policy catches more balls than the VAE-LSTM's (median real catch rate)",
         "{} vs {}, {}".format(*pp("dpmcNFCatchMedian", "dpmcVAECatchMedian", "dpmcNFvsVAETestPFormatted")),
         f"{num(nf_c, 'percent')} vs {num(vae_c, 'percent')}, {num(get('catching.nf_vs_vae.p'), 'p')}",
-        None if not (finite(nf_c) and finite(vae_c)) else nf_c > vae_c)
+        None if not (finite(nf_c) and finite(vae_c)) else nf_c > vae_c,
+    )
 
     te = get("catching.neural_field.transfer_efficiency")
-    add(f"Catching: the neural field's transfer efficiency is high (>= {HIGH_TRANSFER:.0%} of the physics baseline)",
-        pp("dpmcNFTransferEfficiency")[0], num(te, "percent"), None if not finite(te) else te >= HIGH_TRANSFER,
-        f"physics baseline median {num(get('catching.physics.catch_rate.median'), 'percent')}")
+    add(
+        f"Catching: the neural field's transfer efficiency is high (>= {HIGH_TRANSFER:.0%} of the physics baseline)",
+        pp("dpmcNFTransferEfficiency")[0],
+        num(te, "percent"),
+        None if not finite(te) else te >= HIGH_TRANSFER,
+        f"physics baseline median {num(get('catching.physics.catch_rate.median'), 'percent')}",
+    )
 
     add(*body_schema_finding(get, pp, bs.get("n_seeds", 0)))
     return out
@@ -163,18 +198,37 @@ def judge_spatial(beyond: dict) -> list[dict]:
     def add(benefit, key, fmt, better):
         v = {m: get(key.format(m=m)) for m in ("neural_field", SPATIAL_MODEL, "vae_lstm")}
         measured = all(finite(x) for x in v.values())
-        status = "not measured" if not measured else ("shared" if better(v[SPATIAL_MODEL], v["vae_lstm"])
-                                                      else "not shared")
-        out.append({"benefit": benefit, "ours": " / ".join(num(v[m], fmt) for m in v), "status": status,
-                    "field_has_it": bool(measured and better(v["neural_field"], v["vae_lstm"]))})
+        status = (
+            "not measured" if not measured else ("shared" if better(v[SPATIAL_MODEL], v["vae_lstm"]) else "not shared")
+        )
+        out.append(
+            {
+                "benefit": benefit,
+                "ours": " / ".join(num(v[m], fmt) for m in v),
+                "status": status,
+                "field_has_it": bool(measured and better(v["neural_field"], v["vae_lstm"])),
+            }
+        )
 
     for world in experiments.PREDICTION_WORLDS:
-        add(f"{world.capitalize()}: a lower blind prediction loss than the VAE-LSTM (median)",
-            f"{world}.models.{{m}}.median", "sci", lambda a, b: a < b)
-    add("Ballistic: never teleports (> 3 px) where the VAE-LSTM does (sequence rate)",
-        "failure.ballistic.{m}.teleport_rate_sequence", "percent", lambda a, b: a == 0 and b > 0)
-    add("Catching: a higher real catch rate than the VAE-LSTM's policy (median)",
-        "catching.models.{m}.median", "percent", lambda a, b: a > b)
+        add(
+            f"{world.capitalize()}: a lower blind prediction loss than the VAE-LSTM (median)",
+            f"{world}.models.{{m}}.median",
+            "sci",
+            lambda a, b: a < b,
+        )
+    add(
+        "Ballistic: never teleports (> 3 px) where the VAE-LSTM does (sequence rate)",
+        "failure.ballistic.{m}.teleport_rate_sequence",
+        "percent",
+        lambda a, b: a == 0 and b > 0,
+    )
+    add(
+        "Catching: a higher real catch rate than the VAE-LSTM's policy (median)",
+        "catching.models.{m}.median",
+        "percent",
+        lambda a, b: a > b,
+    )
     return out
 
 
@@ -185,23 +239,36 @@ def body_schema_finding(get, pp, n: int) -> tuple:
     r_ch, c_ch = ("shoulder_R", "elbow_R"), ("shoulder_C", "elbow_C")
     measured = all(finite(med[c]) for c in MOTOR_CHANNELS)
     ok = measured and all(med[r] > 1 for r in r_ch) and min(med[r] for r in r_ch) > max(med[c] for c in c_ch)
-    sig = measured and all(finite(pv[c]) for c in MOTOR_CHANNELS) and \
-        all(pv[r] < SIGNIFICANCE for r in r_ch) and all(pv[c] >= SIGNIFICANCE for c in c_ch)
-    floor = (f"; with {n} seed{'s' if n != 1 else ''} the exact one-sided Wilcoxon p cannot go below {0.5 ** n:.3g}"
-             if 0 < n < 6 else "")
-    paper = [pp(*(f"bodySchema{c}SelectivityMedian" for c in names), *(f"bodySchema{c}TestPFormatted" for c in names))
-             for names in (("ShoulderR", "ElbowR"), ("ShoulderC", "ElbowC"))]
+    sig = (
+        measured
+        and all(finite(pv[c]) for c in MOTOR_CHANNELS)
+        and all(pv[r] < SIGNIFICANCE for r in r_ch)
+        and all(pv[c] >= SIGNIFICANCE for c in c_ch)
+    )
+    floor = (
+        f"; with {n} seed{'s' if n != 1 else ''} the exact one-sided Wilcoxon p cannot go below {0.5**n:.3g}"
+        if 0 < n < 6
+        else ""
+    )
+    paper = [
+        pp(*(f"bodySchema{c}SelectivityMedian" for c in names), *(f"bodySchema{c}TestPFormatted" for c in names))
+        for names in (("ShoulderR", "ElbowR"), ("ShoulderC", "ElbowC"))
+    ]
 
     def ours(chs) -> str:
         return ", ".join(num(med[c], "selectivity") for c in chs) + " (" + ", ".join(num(pv[c], "p") for c in chs) + ")"
 
-    return ("Body schema: the reciprocal (R) channels are arm-selective (median > 1, above both C channels), "
-            "the C channels not",
-            "R {}, {} ({}, {}); C {}, {} ({}, {})".format(*paper[0], *paper[1]),
-            f"R {ours(r_ch)}; C {ours(c_ch)}",
-            ok if measured else None,
-            f"the paper's significance pattern (R p < {SIGNIFICANCE}, C p >= {SIGNIFICANCE}) "
-            f"{'holds' if sig else 'does not hold'}{floor}" if measured else "")
+    return (
+        "Body schema: the reciprocal (R) channels are arm-selective (median > 1, above both C channels), "
+        "the C channels not",
+        "R {}, {} ({}, {}); C {}, {} ({}, {})".format(*paper[0], *paper[1]),
+        f"R {ours(r_ch)}; C {ours(c_ch)}",
+        ok if measured else None,
+        f"the paper's significance pattern (R p < {SIGNIFICANCE}, C p >= {SIGNIFICANCE}) "
+        f"{'holds' if sig else 'does not hold'}{floor}"
+        if measured
+        else "",
+    )
 
 
 # --------------------------------------------------------------------------- writing
@@ -222,8 +289,14 @@ def jsonable(x):
     return x
 
 
-def write_report(runs_dir: str | Path, out_dir: str | Path | None = None, *, figures: bool = True,
-                 n_boot: int = N_BOOT, seeds: list[int] | None = None) -> dict[str, Path]:
+def write_report(
+    runs_dir: str | Path,
+    out_dir: str | Path | None = None,
+    *,
+    figures: bool = True,
+    n_boot: int = N_BOOT,
+    seeds: list[int] | None = None,
+) -> dict[str, Path]:
     """Analyse every finished run of runs_dir and write the report (default out_dir: runs_dir/report).
 
     Returns {"results": results.json, "macros": results_macros.tex, "report": report.md} plus
@@ -238,13 +311,22 @@ def write_report(runs_dir: str | Path, out_dir: str | Path | None = None, *, fig
 
         written = figs.write_figures(runs_dir, out / "figures", notes=fig_notes, body_schema_maps=a["figure6"])
     fig_info = {"written": [str(p.relative_to(out)) for p in written], "notes": fig_notes}
-    header = (f"Generated by nfwm {__version__} (nfwm.analysis.report) from {runs_dir}\n"
-              f"SciPy {stats.scipy_version()}; missing numbers are written as \\textbf{{??}}")
+    header = (
+        f"Generated by nfwm {__version__} (nfwm.analysis.report) from {runs_dir}\n"
+        f"SciPy {stats.scipy_version()}; missing numbers are written as \\textbf{{??}}"
+    )
     paths = {"results": out / "results.json", "macros": out / "results_macros.tex", "report": out / "report.md"}
-    doc = {k: a[k] for k in ("results", "beyond_paper", "findings", "spatial", "per_seed", "body_schema_seeds", "runs",
-                             "missing")}
-    doc.update(scipy_version=stats.scipy_version(), numpy_version=np.__version__, nfwm_version=__version__,
-               runs_dir=str(runs_dir), figures=fig_info)
+    doc = {
+        k: a[k]
+        for k in ("results", "beyond_paper", "findings", "spatial", "per_seed", "body_schema_seeds", "runs", "missing")
+    }
+    doc.update(
+        scipy_version=stats.scipy_version(),
+        numpy_version=np.__version__,
+        nfwm_version=__version__,
+        runs_dir=str(runs_dir),
+        figures=fig_info,
+    )
     atomic_write_json(paths["results"], jsonable(doc))
     atomic_write_text(paths["macros"], macros.render_results(a["results"], header))
     atomic_write_text(paths["report"], render_markdown(a, runs_dir, fig_info))
@@ -258,8 +340,9 @@ def add_arguments(parser) -> None:
     """The arguments of `nfwm report`."""
     parser.add_argument("runs_dir", help="root of the run directories (runs/<experiment>/<world>/<model>/seed<k>)")
     parser.add_argument("--out", default=None, help="output directory (default: RUNS_DIR/report)")
-    parser.add_argument("--seeds", type=int, default=None,
-                        help="seeds 0..N-1 are expected in every group (default: every seed found)")
+    parser.add_argument(
+        "--seeds", type=int, default=None, help="seeds 0..N-1 are expected in every group (default: every seed found)"
+    )
     parser.add_argument("--no-figures", action="store_true", help="write the numbers only")
     parser.add_argument("--n-boot", type=int, default=N_BOOT, help="bootstrap resamples for the CIs")
 
@@ -277,6 +360,8 @@ def main(args) -> int:
     for f in doc["findings"]:
         print(f"  [{f['status']}] {f['claim']}")
     n_missing = len(doc["missing"]["macros"])
-    print(f"{n_missing} of {len(MACRO_SPECS)} macros missing; {len(doc['missing']['runs'])} runs not finished"
-          + (f" (see {paths['report']})" if n_missing else ""))
+    print(
+        f"{n_missing} of {len(MACRO_SPECS)} macros missing; {len(doc['missing']['runs'])} runs not finished"
+        + (f" (see {paths['report']})" if n_missing else "")
+    )
     return 0

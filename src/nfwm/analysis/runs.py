@@ -24,9 +24,14 @@ import numpy as np
 from ..io import NfwmError
 from ..runs import METRICS_FILE, run_dir_for, run_key
 
-LABELS = {"neural_field": "neural field", "vae_lstm": "VAE-LSTM", "vae_lstm_pixel": "VAE-LSTM (pixel loss)",
-          "conv_lstm": "ConvLSTM",
-          "physics": "physics baseline", "physics_predictor": "physics, predictor-scored"}
+LABELS = {
+    "neural_field": "neural field",
+    "vae_lstm": "VAE-LSTM",
+    "vae_lstm_pixel": "VAE-LSTM (pixel loss)",
+    "conv_lstm": "ConvLSTM",
+    "physics": "physics baseline",
+    "physics_predictor": "physics, predictor-scored",
+}
 """How each model is named in tables, figures and notes."""
 ROLLOUTS_FILE = "rollouts.npz"
 """A run's stored evaluation sequences (written by the experiments)."""
@@ -104,8 +109,10 @@ def read_metrics(run_dir: Path) -> dict:
         return read_json(path)
     except NfwmError as exc:
         # metrics.json is written last and atomically: an unreadable one was damaged afterwards
-        raise NfwmError(f"{exc}; delete it and rerun the run (nfwm train or nfwm reproduce), which evaluates "
-                        "it again from its finished checkpoints") from None
+        raise NfwmError(
+            f"{exc}; delete it and rerun the run (nfwm train or nfwm reproduce), which evaluates "
+            "it again from its finished checkpoints"
+        ) from None
 
 
 def load_finished(runs: Iterable[Run]) -> tuple[dict, dict, list[str]]:

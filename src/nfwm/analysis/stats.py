@@ -153,11 +153,7 @@ def iqm(x) -> float:
 
 
 def bootstrap_ci(
-    x,
-    stat: Callable[..., float] = np.median,
-    n_boot: int = 10_000,
-    seed: int = 0,
-    level: float = 0.95,
+    x, stat: Callable[..., float] = np.median, n_boot: int = 10_000, seed: int = 0, level: float = 0.95
 ) -> dict:
     """Percentile bootstrap confidence interval of `stat`, deterministic for a given seed.
 

@@ -1,7 +1,7 @@
 """report.md: the report's analysis as markdown text, one function per section.
 
-    render_markdown(a, runs_dir, figures)   the whole file from `report.analyse`'s dict
-    num, plain, g, pct, with_ci             numbers as the report prints them ('missing', 'n/a' for gaps)
+render_markdown(a, runs_dir, figures)   the whole file from `report.analyse`'s dict
+num, plain, g, pct, with_ci             numbers as the report prints them ('missing', 'n/a' for gaps)
 """
 
 from __future__ import annotations
@@ -59,15 +59,20 @@ def label(model: str) -> str:
 def comparison_row(name: str, c: dict, f: Callable[[float], str]) -> str:
     """One table row of a `experiments.compare` result keyed "<a>_vs_<b>", differences printed with f."""
     a, b = name.split("_vs_")
-    return (f"| {label(a)} vs {label(b)} (n = {c['n'][0]}, {c['n'][1]}) | "
-            f"{with_ci(c['probability_of_improvement'], c['poi_ci'], g)} | "
-            f"{with_ci(c['median_difference'], c['median_difference_ci'], f)} | {g(c['U'])} | {g(c['p'])} |")
+    return (
+        f"| {label(a)} vs {label(b)} (n = {c['n'][0]}, {c['n'][1]}) | "
+        f"{with_ci(c['probability_of_improvement'], c['poi_ci'], g)} | "
+        f"{with_ci(c['median_difference'], c['median_difference_ci'], f)} | {g(c['U'])} | {g(c['p'])} |"
+    )
 
 
 def comparison_table(comparisons: dict, f: Callable[[float], str], better: str) -> list[str]:
     """The comparisons' table, its heading saying which way is better."""
-    return (["", f"| comparison ({better}) | P(improvement) [95% CI] | median difference [95% CI] | U | p |",
-             "|---|---|---|---|---|"] + [comparison_row(name, c, f) for name, c in comparisons.items()])
+    return [
+        "",
+        f"| comparison ({better}) | P(improvement) [95% CI] | median difference [95% CI] | U | p |",
+        "|---|---|---|---|---|",
+    ] + [comparison_row(name, c, f) for name, c in comparisons.items()]
 
 
 # --------------------------------------------------------------------------- sections
@@ -78,18 +83,27 @@ def head(a: dict, runs_dir: Path) -> list[str]:
     beyond = a["beyond_paper"]
     n_done = sum(r["finished"] for r in a["runs"])
     precision = ", ".join(f"{p} {n}" for p, n in beyond["training_precision"].items()) or "not recorded in the runs"
-    return ["# Reproduction report", "",
-            f"Runs directory: `{runs_dir}`. Finished runs: {n_done} of {len(a['runs'])} run directories. "
-            f"SciPy {stats.scipy_version()}, numpy {np.__version__}, nfwm {__version__}.",
-            f"Bootstraps: {beyond['bootstrap']['n_boot']} resamples, seed {BOOT_SEED}, percentile 95% intervals.",
-            "Training arithmetic (train.precision, stages trained): " + precision + ".", ""]
+    return [
+        "# Reproduction report",
+        "",
+        f"Runs directory: `{runs_dir}`. Finished runs: {n_done} of {len(a['runs'])} run directories. "
+        f"SciPy {stats.scipy_version()}, numpy {np.__version__}, nfwm {__version__}.",
+        f"Bootstraps: {beyond['bootstrap']['n_boot']} resamples, seed {BOOT_SEED}, percentile 95% intervals.",
+        "Training arithmetic (train.precision, stages trained): " + precision + ".",
+        "",
+    ]
 
 
 def findings(found: list[dict]) -> list[str]:
     """One row per finding of the paper with its verdict."""
-    L = ["## Findings of the paper", "",
-         "Each finding is judged on the direction of the paper's claim with our runs; significance is shown beside it.",
-         "", "| finding | paper | ours | verdict |", "|---|---|---|---|"]
+    L = [
+        "## Findings of the paper",
+        "",
+        "Each finding is judged on the direction of the paper's claim with our runs; significance is shown beside it.",
+        "",
+        "| finding | paper | ours | verdict |",
+        "|---|---|---|---|",
+    ]
     for f in found:
         note = f" ({f['note']})" if f["note"] else ""
         L.append(f"| {f['claim']} | {f['paper']} | {f['ours']}{note} | **{f['status']}** |")
@@ -100,11 +114,16 @@ def spatial(found: list[dict]) -> list[str]:
     """The paper's closing prediction, tested with the ConvLSTM: one row per benefit of the field."""
     if not found or all(f["status"] == "not measured" for f in found):
         return []
-    L = ["## Do spatially structured models share the field's benefits? (the ConvLSTM)", "",
-         "The paper predicts that models with the field's spatial structure share its benefits over the VAE-LSTM. "
-         "Each benefit is judged by the ConvLSTM against the VAE-LSTM, as the field's is; never in the paper's "
-         "macros.", "", "| benefit | neural field / ConvLSTM / VAE-LSTM | the field has it | the ConvLSTM |",
-         "|---|---|---|---|"]
+    L = [
+        "## Do spatially structured models share the field's benefits? (the ConvLSTM)",
+        "",
+        "The paper predicts that models with the field's spatial structure share its benefits over the VAE-LSTM. "
+        "Each benefit is judged by the ConvLSTM against the VAE-LSTM, as the field's is; never in the paper's "
+        "macros.",
+        "",
+        "| benefit | neural field / ConvLSTM / VAE-LSTM | the field has it | the ConvLSTM |",
+        "|---|---|---|---|",
+    ]
     for f in found:
         L.append(f"| {f['benefit']} | {f['ours']} | {'yes' if f['field_has_it'] else 'no'} | **{f['status']}** |")
     return L + [""]
@@ -133,16 +152,22 @@ def missing(gaps: dict, figures: dict) -> list[str]:
 def paper_numbers(results: dict) -> list[str]:
     """Every macro of the paper, the paper's value beside ours, by section."""
     paper = macros.paper_macros()
-    L = ["## The paper's numbers beside ours", "",
-         "Every macro of the paper's results_macros.tex; ours as written to results_macros.tex.", ""]
+    L = [
+        "## The paper's numbers beside ours",
+        "",
+        "Every macro of the paper's results_macros.tex; ours as written to results_macros.tex.",
+        "",
+    ]
     values = macros.values_from_results(results)
     for title, names in macros.SECTIONS:
         L += [f"### {title}", "", "| macro | what | paper | ours |", "|---|---|---|---|"]
         for name in names:
             spec = MACRO_SPECS[name]
             ours = macros.format_value(spec.fmt, values[name])
-            L.append(f"| `{name}` | {spec.description} | {plain(paper[name])} | "
-                     f"{'**missing**' if ours is None else plain(ours)} |")
+            L.append(
+                f"| `{name}` | {spec.description} | {plain(paper[name])} | "
+                f"{'**missing**' if ours is None else plain(ours)} |"
+            )
         L.append("")
     return L
 
@@ -151,53 +176,88 @@ def prediction(beyond: dict) -> list[str]:
     """Experiment 1 beyond the paper: each world's losses and comparisons, then the failure modes."""
     L = []
     for world in PREDICTION_WORLDS:
-        L += [f"### {world.capitalize()}: blind prediction MSE", "",
-              "| model | n | median [95% CI] | IQM | mean | empty-frame MSE | last-observed MSE | "
-              "beats both references |",
-              "|---|---|---|---|---|---|---|---|"]
+        L += [
+            f"### {world.capitalize()}: blind prediction MSE",
+            "",
+            "| model | n | median [95% CI] | IQM | mean | empty-frame MSE | last-observed MSE | "
+            "beats both references |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for model, d in beyond[world]["models"].items():
             b, n = d["beats_references"]
-            L.append(f"| {label(model)} | {d['n']} | {with_ci(d['median'], d['median_ci'], g)} | "
-                     f"{g(d['iqm'])} | {g(d['mean'])} | {g(d['references']['empty_frame'])} | "
-                     f"{g(d['references']['last_observed'])} | {b} of {n} runs |")
+            L.append(
+                f"| {label(model)} | {d['n']} | {with_ci(d['median'], d['median_ci'], g)} | "
+                f"{g(d['iqm'])} | {g(d['mean'])} | {g(d['references']['empty_frame'])} | "
+                f"{g(d['references']['last_observed'])} | {b} of {n} runs |"
+            )
         L += comparison_table(beyond[world]["comparisons"], g, "lower loss is better") + [""]
         if beyond[world].get("vae_reconstruction"):
-            L += ["VAE reconstructions of the held-out frames (ratio = reconstruction MSE / empty-frame MSE; "
-                  "sharp at most 0.1):", "", "| model | n | ratio median | ratio IQR | reconstruction MSE | "
-                  "empty-frame MSE |", "|---|---|---|---|---|---|"]
+            L += [
+                "VAE reconstructions of the held-out frames (ratio = reconstruction MSE / empty-frame MSE; "
+                "sharp at most 0.1):",
+                "",
+                "| model | n | ratio median | ratio IQR | reconstruction MSE | empty-frame MSE |",
+                "|---|---|---|---|---|---|",
+            ]
             for model, r in beyond[world]["vae_reconstruction"].items():
-                L.append(f"| {label(model)} | {r['n']} | {g(r['median'])} | {g(r['iqr_low'])}-{g(r['iqr_high'])} | "
-                         f"{g(r['mse'])} | {g(r['empty_frame_mse'])} |")
+                L.append(
+                    f"| {label(model)} | {r['n']} | {g(r['median'])} | {g(r['iqr_low'])}-{g(r['iqr_high'])} | "
+                    f"{g(r['mse'])} | {g(r['empty_frame_mse'])} |"
+                )
             L.append("")
-    L += ["### Failure modes: centroid displacement per blind step (pooled over seeds and sequences)", "",
-          "| world | model | mean | median | p95 | max | teleport rate (steps) | teleport rate (sequences) | "
-          "sequences | steps excluded (empty frames) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    L += [
+        "### Failure modes: centroid displacement per blind step (pooled over seeds and sequences)",
+        "",
+        "| world | model | mean | median | p95 | max | teleport rate (steps) | teleport rate (sequences) | "
+        "sequences | steps excluded (empty frames) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for world, by in beyond["failure"].items():
         for model, fm in by.items():
-            L.append(f"| {world} | {label(model)} | {g(fm['mean'])} | {g(fm['median'])} | {g(fm['p95'])} | "
-                     f"{g(fm['max'])} | {pct(fm['teleport_rate_frame'])} | {pct(fm['teleport_rate_sequence'])} | "
-                     f"{fm['n_sequences']} | {fm['n_excluded_steps']} |")
+            L.append(
+                f"| {world} | {label(model)} | {g(fm['mean'])} | {g(fm['median'])} | {g(fm['p95'])} | "
+                f"{g(fm['max'])} | {pct(fm['teleport_rate_frame'])} | {pct(fm['teleport_rate_sequence'])} | "
+                f"{fm['n_sequences']} | {fm['n_excluded_steps']} |"
+            )
     return L
 
 
 def catching(beyond: dict) -> list[str]:
     """Experiment 2 beyond the paper: catch rates with transfer, comparisons, world models, diagnostics."""
     c = beyond["catching"]
-    L = ["", "### Catching: real catch rate", "",
-         "| model | n | median [95% CI] | IQM | mean | transfer efficiency [95% CI] |", "|---|---|---|---|---|---|"]
+    L = [
+        "",
+        "### Catching: real catch rate",
+        "",
+        "| model | n | median [95% CI] | IQM | mean | transfer efficiency [95% CI] |",
+        "|---|---|---|---|---|---|",
+    ]
     for model, d in c["models"].items():
         te = with_ci(d["transfer_efficiency"], d["transfer_efficiency_ci"], pct) if "transfer_efficiency" in d else ""
-        L.append(f"| {label(model)} | {d['n']} | {with_ci(d['median'], d['median_ci'], pct)} | "
-                 f"{pct(d['iqm'])} | {pct(d['mean'])} | {te} |")
+        L.append(
+            f"| {label(model)} | {d['n']} | {with_ci(d['median'], d['median_ci'], pct)} | "
+            f"{pct(d['iqm'])} | {pct(d['mean'])} | {te} |"
+        )
     L += comparison_table(c["comparisons"], pct, "higher rate is better")
-    L += ["", "### Catching: the arm world models' held-out blind MSE", "",
-          "| model | n | median [95% CI] | IQM | empty-frame MSE | last-observed MSE |", "|---|---|---|---|---|---|"]
+    L += [
+        "",
+        "### Catching: the arm world models' held-out blind MSE",
+        "",
+        "| model | n | median [95% CI] | IQM | empty-frame MSE | last-observed MSE |",
+        "|---|---|---|---|---|---|",
+    ]
     for model, d in c["world_models"].items():
-        L.append(f"| {label(model)} | {d['n']} | {with_ci(d['median'], d['median_ci'], g)} | {g(d['iqm'])} | "
-                 f"{g(d['references']['empty_frame'])} | {g(d['references']['last_observed'])} |")
-    L += ["", "### Catching: standing diagnostics (per seed; docs/catching.md)", "",
-          "| model | seed | " + " | ".join(name for name, _ in DIAGNOSTICS) + " |",
-          "|---|---|" + "---|" * len(DIAGNOSTICS)]
+        L.append(
+            f"| {label(model)} | {d['n']} | {with_ci(d['median'], d['median_ci'], g)} | {g(d['iqm'])} | "
+            f"{g(d['references']['empty_frame'])} | {g(d['references']['last_observed'])} |"
+        )
+    L += [
+        "",
+        "### Catching: standing diagnostics (per seed; docs/catching.md)",
+        "",
+        "| model | seed | " + " | ".join(name for name, _ in DIAGNOSTICS) + " |",
+        "|---|---|" + "---|" * len(DIAGNOSTICS),
+    ]
     for model, cols in c.get("diagnostics", {}).items():
         seeds = sorted({seed for by in cols.values() for seed in by})
         for seed in seeds:
@@ -209,12 +269,19 @@ def catching(beyond: dict) -> list[str]:
 def body_schema(beyond: dict) -> list[str]:
     """Experiment 3 beyond the paper: each channel's selectivity over seeds."""
     bsb = beyond["body_schema"]
-    L = ["", f"### Body schema: selectivity per seed (steps: {bsb['steps']})", "",
-         "| channel | n | median [95% CI] | IQM | mean | Wilcoxon W+ | one-sided p |", "|---|---|---|---|---|---|---|"]
+    L = [
+        "",
+        f"### Body schema: selectivity per seed (steps: {bsb['steps']})",
+        "",
+        "| channel | n | median [95% CI] | IQM | mean | Wilcoxon W+ | one-sided p |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for ch in ("overall",) + MOTOR_CHANNELS:
         d = bsb[ch]
-        L.append(f"| {ch} | {d['n']} | {with_ci(d['median'], d['median_ci'], g)} | {g(d['iqm'])} | {g(d['mean'])} | "
-                 f"{g(d['vs_one']['W'])} | {g(d['vs_one']['p'])} |")
+        L.append(
+            f"| {ch} | {d['n']} | {with_ci(d['median'], d['median_ci'], g)} | {g(d['iqm'])} | {g(d['mean'])} | "
+            f"{g(d['vs_one']['W'])} | {g(d['vs_one']['p'])} |"
+        )
     return L + [""]
 
 
@@ -229,9 +296,11 @@ def per_seed_values(by_group: dict) -> list[str]:
     return L + [""]
 
 
-BEYOND_INTRO = ("Interquartile mean (IQM), bootstrap 95% CI of the median, and for comparisons the probability of "
-                "improvement P(a better than b) = U / (n1 n2) and the difference of medians, each with a stratified "
-                "bootstrap CI (each group resampled within itself).")
+BEYOND_INTRO = (
+    "Interquartile mean (IQM), bootstrap 95% CI of the median, and for comparisons the probability of "
+    "improvement P(a better than b) = U / (n1 n2) and the difference of medians, each with a stratified "
+    "bootstrap CI (each group resampled within itself)."
+)
 
 
 def render_markdown(a: dict, runs_dir: Path, figures: dict) -> str:

@@ -42,8 +42,9 @@ def check_buildable(cfg) -> None:
     world = make_world(cfg.world, **cfg.data.world)  # ParamError names the parameter
     allowed = set(MODELS) | ({"physics", "physics_predictor"} if cfg.experiment == "catching" else set())
     if cfg.model.name not in allowed:
-        raise NfwmError(f"unknown model {cfg.model.name!r} for {cfg.experiment}: "
-                        f"choose one of {', '.join(sorted(allowed))}")
+        raise NfwmError(
+            f"unknown model {cfg.model.name!r} for {cfg.experiment}: choose one of {', '.join(sorted(allowed))}"
+        )
     if cfg.model.name in MODELS:
         try:
             build_model(cfg.model.name, frame_shape=world.frame_shape, motor_dim=world.action_dim, **cfg.model.kwargs)
@@ -58,4 +59,3 @@ def run_experiment(cfg, runs_dir: str | Path, progress: bool = True) -> Path:
     if not is_finished(run_dir):
         importlib.import_module(EXPERIMENTS[cfg.experiment]).run(cfg, run_dir, progress=progress)
     return run_dir
-

@@ -45,8 +45,8 @@ def predict(model, frames: torch.Tensor, motors, n_observed: int, device, batch:
     model.eval()
     out = []
     for i in range(0, len(frames), batch):
-        f = frames[i:i + batch].to(device)
-        m = None if motors is None else motors[i:i + batch].to(device)
+        f = frames[i : i + batch].to(device)
+        m = None if motors is None else motors[i : i + batch].to(device)
         out.append(model.rollout(f, m, n_observed).float().cpu())
     model.train()
     return torch.cat(out)
@@ -61,16 +61,16 @@ def reconstruction(model, frames: torch.Tensor, device, batch: int = EVAL_BATCH)
     flat = frames.flatten(0, 1)  # (N T, 1, H, W)
     sq = 0.0
     for i in range(0, len(flat), batch * 8):
-        x = flat[i:i + batch * 8].to(device)
+        x = flat[i : i + batch * 8].to(device)
         sq += float(((model.decode(model.encode(x)).float() - x) ** 2).sum())
     model.train()
-    mse, empty = sq / flat.numel(), float((flat ** 2).mean())
+    mse, empty = sq / flat.numel(), float((flat**2).mean())
     return {"mse": mse, "empty_frame_mse": empty, "ratio": mse / empty if empty > 0 else float("nan")}
 
 
 def evaluate(preds: torch.Tensor, frames: torch.Tensor, n_observed: int) -> dict:
     """Every Experiment 1 measure of blind predictions preds (N, T-1, 1, H, W) of frames (N, T, 1, H, W)."""
-    blind_pred = preds[:, n_observed - 1:].numpy()  # (N, T - n_observed, 1, H, W)
+    blind_pred = preds[:, n_observed - 1 :].numpy()  # (N, T - n_observed, 1, H, W)
     blind_true = frames[:, n_observed:].numpy()
     per_step = metrics.mse_per_step(blind_pred, blind_true)
     refs = metrics.trivial_references(frames.numpy(), n_observed)
@@ -99,8 +99,9 @@ def _start(cfg: RunConfig, run_dir: Path) -> torch.device:
 
 def _model(cfg: RunConfig, world, device):
     torch.manual_seed(cfg.seed)  # the model's initialisation
-    return build_model(cfg.model.name, frame_shape=world.frame_shape, motor_dim=world.action_dim,
-                       **cfg.model.kwargs).to(device)
+    return build_model(
+        cfg.model.name, frame_shape=world.frame_shape, motor_dim=world.action_dim, **cfg.model.kwargs
+    ).to(device)
 
 
 def _probe_eval(test, n_obs: int, device):
@@ -109,7 +110,7 @@ def _probe_eval(test, n_obs: int, device):
 
     def eval_fn(m) -> dict:
         p = predict(m, probe.frames, probe.motors, n_obs, device)
-        return {"test_blind_mse": float(((p[:, n_obs - 1:] - probe.frames[:, n_obs:]) ** 2).mean())}
+        return {"test_blind_mse": float(((p[:, n_obs - 1 :] - probe.frames[:, n_obs:]) ** 2).mean())}
 
     return eval_fn
 
@@ -123,19 +124,26 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     t_data = time.perf_counter() - t0
     model = _model(cfg, world, device)
     t1 = time.perf_counter()
-    train_logs = fit(model, cfg, run_dir / "world_model", train, eval_fn=_probe_eval(test, cfg.data.n_observed, device),
-                     progress=progress)
+    train_logs = fit(
+        model,
+        cfg,
+        run_dir / "world_model",
+        train,
+        eval_fn=_probe_eval(test, cfg.data.n_observed, device),
+        progress=progress,
+    )
     return _finish(cfg, run_dir, model, test, train_logs, t_data, time.perf_counter() - t1, device)
 
 
-def _finish(cfg: RunConfig, run_dir: Path, model, test, train_logs: dict, t_data: float, t_train: float,
-            device) -> dict:
+def _finish(
+    cfg: RunConfig, run_dir: Path, model, test, train_logs: dict, t_data: float, t_train: float, device
+) -> dict:
     """Evaluate the trained model on the test set; write rollouts.npz, then metrics.json."""
     n_obs = cfg.data.n_observed
     t1 = time.perf_counter()
     preds = predict(model, test.frames, test.motors, n_obs, device)
     result = evaluate(preds, test.frames, n_obs)
-    blind_pred = preds[:, n_obs - 1:]
+    blind_pred = preds[:, n_obs - 1 :]
     k = min(FIGURE_SEQUENCES, len(preds))
     atomic_savez(
         run_dir / "rollouts.npz",
@@ -151,9 +159,15 @@ def _finish(cfg: RunConfig, run_dir: Path, model, test, train_logs: dict, t_data
         result["vae_reconstruction"] = reconstruction(model, test.frames, device)
     t_eval = time.perf_counter() - t1
     out = {
-        "experiment": cfg.experiment, "world": cfg.world, "model": cfg.model.name, "seed": cfg.seed,
-        "preset": cfg.preset, "n_params": count_parameters(model), "n_test": int(len(test.frames)),
-        "n_observed": n_obs, "seq_len": cfg.data.seq_len,
+        "experiment": cfg.experiment,
+        "world": cfg.world,
+        "model": cfg.model.name,
+        "seed": cfg.seed,
+        "preset": cfg.preset,
+        "n_params": count_parameters(model),
+        "n_test": int(len(test.frames)),
+        "n_observed": n_obs,
+        "seq_len": cfg.data.seq_len,
         **result,
         "train": train_logs,
         "wall_time_s": {"data": t_data, "train": t_train, "eval": t_eval},

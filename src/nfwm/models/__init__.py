@@ -36,5 +36,14 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-__all__ = ["MODELS", "WorldModel", "NeuralField", "VAELSTM", "VAELSTMPixel", "ConvLSTM", "build_model",
-           "count_parameters", "blind_mse"]
+__all__ = [
+    "MODELS",
+    "WorldModel",
+    "NeuralField",
+    "VAELSTM",
+    "VAELSTMPixel",
+    "ConvLSTM",
+    "build_model",
+    "count_parameters",
+    "blind_mse",
+]

@@ -72,8 +72,7 @@ class WorldModel(nn.Module):
         """The part of the state that analysis reads, one (B, ...) tensor (e.g. the field (B, C, H, W))."""
         raise NotImplementedError
 
-    def rollout(self, frames: Tensor, motors: Tensor | None = None, n_observed: int = 3,
-                return_states: bool = False):
+    def rollout(self, frames: Tensor, motors: Tensor | None = None, n_observed: int = 3, return_states: bool = False):
         """Predict frames[:, 1:] seeing frames[:, t] only for t < n_observed.
 
         Returns preds (B, T-1, 1, H, W), or (preds, states) with states (B, T-1, ...)
@@ -143,8 +142,12 @@ class WorldModel(nn.Module):
     def check_inputs(self, frames: Tensor, motors: Tensor | None, n_observed: int) -> tuple[int, int]:
         """Validate a rollout's inputs; returns (B, T)."""
         expected = f"(B, T, {', '.join(map(str, self.frame_shape))}) with T >= 2"
-        if not isinstance(frames, Tensor) or frames.dim() != 5 or tuple(frames.shape[2:]) != self.frame_shape \
-                or frames.shape[1] < 2:
+        if (
+            not isinstance(frames, Tensor)
+            or frames.dim() != 5
+            or tuple(frames.shape[2:]) != self.frame_shape
+            or frames.shape[1] < 2
+        ):
             raise ValueError(f"frames must have shape {expected}, got {_shape(frames)}")
         if frames.dtype != self._dtype():
             raise ValueError(f"frames must be {self._dtype()} of shape {expected}, got {frames.dtype}")

@@ -32,8 +32,13 @@ class FrameEncoder(nn.Module):
     one large update still passes a gradient, so a whole layer cannot die and leave the reader
     blind to its frames."""
 
-    def __init__(self, frame_shape: tuple[int, int, int], channels: Sequence[int] = (8, 16, 16), feature_dim: int = 64,
-                 negative_slope: float = 0.0):
+    def __init__(
+        self,
+        frame_shape: tuple[int, int, int],
+        channels: Sequence[int] = (8, 16, 16),
+        feature_dim: int = 64,
+        negative_slope: float = 0.0,
+    ):
         super().__init__()
         frame_shape = tuple(int(s) for s in frame_shape)
         if len(frame_shape) != 3 or frame_shape[0] != 1 or min(frame_shape) < 1:
@@ -64,16 +69,23 @@ class FrameEncoder(nn.Module):
 class FrameReader(nn.Module):
     """A FrameEncoder and the hparams of a recurrent reader of frames (CatchPredictor, Policy)."""
 
-    def __init__(self, frame_shape: tuple[int, int, int], channels: Sequence[int], feature_dim: int,
-                 hidden_dim: int, negative_slope: float = 0.0):
+    def __init__(
+        self,
+        frame_shape: tuple[int, int, int],
+        channels: Sequence[int],
+        feature_dim: int,
+        hidden_dim: int,
+        negative_slope: float = 0.0,
+    ):
         super().__init__()
         if not isinstance(hidden_dim, int) or hidden_dim < 1:
             raise ValueError(f"hidden_dim must be an integer >= 1, got {hidden_dim!r}")
         self.encoder = FrameEncoder(frame_shape, channels, feature_dim, negative_slope)
         self.frame_shape = self.encoder.frame_shape
         self.hidden_dim = hidden_dim
-        self.hparams = dict(frame_shape=self.frame_shape, channels=list(channels), feature_dim=feature_dim,
-                            hidden_dim=hidden_dim)
+        self.hparams = dict(
+            frame_shape=self.frame_shape, channels=list(channels), feature_dim=feature_dim, hidden_dim=hidden_dim
+        )
 
 
 class CatchPredictor(FrameReader):
@@ -81,8 +93,13 @@ class CatchPredictor(FrameReader):
 
     name = "catch_predictor"
 
-    def __init__(self, frame_shape: tuple[int, int, int], channels: Sequence[int] = (8, 16, 16),
-                 feature_dim: int = 64, hidden_dim: int = 32):
+    def __init__(
+        self,
+        frame_shape: tuple[int, int, int],
+        channels: Sequence[int] = (8, 16, 16),
+        feature_dim: int = 64,
+        hidden_dim: int = 32,
+    ):
         """
         frame_shape: (1, H, W) of the frames it reads.
         channels: output maps of the encoder's stride-2 convolutions.
@@ -96,8 +113,9 @@ class CatchPredictor(FrameReader):
     def forward(self, frames: Tensor) -> Tensor:
         """Logits (B, T) of frames (B, T, 1, H, W); logits[:, t] reads frames[:, :t + 1] only."""
         if frames.dim() != 5 or tuple(frames.shape[2:]) != self.frame_shape:
-            raise ValueError(f"frames must have shape (B, T, {', '.join(map(str, self.frame_shape))}), "
-                             f"got {tuple(frames.shape)}")
+            raise ValueError(
+                f"frames must have shape (B, T, {', '.join(map(str, self.frame_shape))}), got {tuple(frames.shape)}"
+            )
         B, T = frames.shape[:2]
         feats = self.encoder(frames.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, F)
         hidden, _ = self.lstm(feats)  # (B, T, hidden)
@@ -127,8 +145,11 @@ class CatchPredictor(FrameReader):
         loss = F.binary_cross_entropy_with_logits(logits, labels)
         with torch.no_grad():
             right = (logits > 0) == (labels > 0.5)  # (B, T)
-        return loss, {"bce": loss.item(), "accuracy": right.float().mean().item(),
-                      "final_accuracy": right[:, -1].float().mean().item()}
+        return loss, {
+            "bce": loss.item(),
+            "accuracy": right.float().mean().item(),
+            "final_accuracy": right[:, -1].float().mean().item(),
+        }
 
     def _check_stage(self, stage: str) -> None:
         if stage not in self.stages():

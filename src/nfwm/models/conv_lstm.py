@@ -47,8 +47,13 @@ class ConvLSTM(WorldModel):
             raise ValueError(f"kernel_size must be an odd integer >= 1, got {kernel_size!r}")
         if not isinstance(hidden_channels, int) or hidden_channels < 1:
             raise ValueError(f"hidden_channels must be an integer >= 1, got {hidden_channels!r}")
-        self.hparams = dict(frame_shape=self.frame_shape, motor_dim=motor_dim, hidden_channels=hidden_channels,
-                            kernel_size=kernel_size, feedback=bool(feedback))
+        self.hparams = dict(
+            frame_shape=self.frame_shape,
+            motor_dim=motor_dim,
+            hidden_channels=hidden_channels,
+            kernel_size=kernel_size,
+            feedback=bool(feedback),
+        )
         self.hidden_channels, self.feedback = hidden_channels, bool(feedback)
         C = hidden_channels
         self.gates = nn.Conv2d(1 + motor_dim + C, 4 * C, kernel_size, padding=kernel_size // 2)

@@ -95,10 +95,17 @@ class NeuralField(WorldModel):
             raise ValueError(f"kernel_init must be 'random' or 'identity', got {kernel_init!r}")
         if not 0 <= init_noise:
             raise ValueError(f"init_noise must be >= 0, got {init_noise!r}")
-        self.hparams = dict(frame_shape=self.frame_shape, motor_dim=motor_dim, channels=channels,
-                            kernel_size=kernel_size, input_kernel_size=input_kernel_size,
-                            dt_over_tau=dt_over_tau, init_gain=init_gain, kernel_init=kernel_init,
-                            init_noise=init_noise)
+        self.hparams = dict(
+            frame_shape=self.frame_shape,
+            motor_dim=motor_dim,
+            channels=channels,
+            kernel_size=kernel_size,
+            input_kernel_size=input_kernel_size,
+            dt_over_tau=dt_over_tau,
+            init_gain=init_gain,
+            kernel_init=kernel_init,
+            init_noise=init_noise,
+        )
         self.channels = channels
         self.dt_over_tau = float(dt_over_tau)
         # The equation has no bias in K or W_in: with no input and h = 0 the field stays at 0.
@@ -148,8 +155,7 @@ class NeuralField(WorldModel):
         h = self.update(state, None if frame is None else self.input(frame), motor)
         return h, self.readout(h)  # (B, C, H, W), (B, 1, H, W)
 
-    def rollout(self, frames: Tensor, motors: Tensor | None = None, n_observed: int = 3,
-                return_states: bool = False):
+    def rollout(self, frames: Tensor, motors: Tensor | None = None, n_observed: int = 3, return_states: bool = False):
         # Same protocol as WorldModel.rollout, with the input convolution batched over the
         # observed frames. The readout runs inside the loop on each new state: once after the
         # loop it reads a stacked (B, T-1, C, H, W) tensor through strided slices in the backward,

@@ -63,8 +63,15 @@ class Policy(FrameReader):
 
     name = "policy"
 
-    def __init__(self, frame_shape: tuple[int, int, int], channels: Sequence[int] = (8, 16, 16),
-                 feature_dim: int = 64, hidden_dim: int = 64, frame_skip: bool = False, negative_slope: float = 0.0):
+    def __init__(
+        self,
+        frame_shape: tuple[int, int, int],
+        channels: Sequence[int] = (8, 16, 16),
+        feature_dim: int = 64,
+        hidden_dim: int = 64,
+        frame_skip: bool = False,
+        negative_slope: float = 0.0,
+    ):
         """
         frame_shape: (1, H, W) of the frames it reads.
         channels: output maps of the encoder's stride-2 convolutions.
@@ -108,6 +115,7 @@ class Policy(FrameReader):
 
 # ---- simulators -------------------------------------------------------------------------
 
+
 class WorldModelSimulator:
     """A frozen world model as the simulator: observes real frames for t < n_observed, then blind."""
 
@@ -143,8 +151,16 @@ class PhysicsSimulator:
             return sim_state, self.world.render(sim_state), sim_state
 
 
-def imagine(policy: Policy, simulator, frames: Tensor, states: Tensor, hold: Tensor, n_observed: int,
-            steps: int, segment_steps: int = 0) -> dict:
+def imagine(
+    policy: Policy,
+    simulator,
+    frames: Tensor,
+    states: Tensor,
+    hold: Tensor,
+    n_observed: int,
+    steps: int,
+    segment_steps: int = 0,
+) -> dict:
     """A whole episode of `steps` states in a simulator, driven by the policy from t = n_observed - 1.
 
     frames (B, >= n_observed, 1, H, W): the real start frames; states (B, >= 1, S) the real
@@ -224,6 +240,7 @@ class PolicyController:
 
 # ---- training -----------------------------------------------------------------------------
 
+
 def freeze(module: nn.Module) -> nn.Module:
     """requires_grad False on every parameter and eval mode: gradients pass through, nothing updates."""
     module.requires_grad_(False)
@@ -238,10 +255,21 @@ class PolicyTrainer(nn.Module):
     `nfwm.experiments.catching`).
     """
 
-    def __init__(self, policy: Policy, simulator, hold: Tensor, episode_steps: int,
-                 catch_predictor: CatchPredictor | None = None, scorer: str = "catch_predictor",
-                 soft_catch_fn=None, segment_steps: int = 0, action_reg: float = 0.01,
-                 objective: str = "mean_prob", smoothness_reg: float = 0.0, soft_catch_log_fn=None):
+    def __init__(
+        self,
+        policy: Policy,
+        simulator,
+        hold: Tensor,
+        episode_steps: int,
+        catch_predictor: CatchPredictor | None = None,
+        scorer: str = "catch_predictor",
+        soft_catch_fn=None,
+        segment_steps: int = 0,
+        action_reg: float = 0.01,
+        objective: str = "mean_prob",
+        smoothness_reg: float = 0.0,
+        soft_catch_log_fn=None,
+    ):
         """
         policy: the network trained.
         simulator: a WorldModelSimulator or PhysicsSimulator; its model is frozen here.
@@ -284,8 +312,11 @@ class PolicyTrainer(nn.Module):
         self.register_buffer("hold", hold.detach().clone(), persistent=False)
         # Held in a plain dict, which nn.Module does not register: the frozen parts stay outside
         # parameters(), state_dict() and .to(); their device is set by whoever builds them.
-        self.frozen = {name: freeze(m) for name, m in (("world_model", getattr(simulator, "model", None)),
-                                                       ("catch_predictor", catch_predictor)) if m is not None}
+        self.frozen = {
+            name: freeze(m)
+            for name, m in (("world_model", getattr(simulator, "model", None)), ("catch_predictor", catch_predictor))
+            if m is not None
+        }
         self.simulator = simulator
 
     @property
@@ -306,8 +337,9 @@ class PolicyTrainer(nn.Module):
         return list(self.policy.parameters())
 
     def rollout(self, frames: Tensor, states: Tensor, n_observed: int) -> dict:
-        return imagine(self.policy, self.simulator, frames, states, self.hold, n_observed,
-                       self.episode_steps, self.segment_steps)
+        return imagine(
+            self.policy, self.simulator, frames, states, self.hold, n_observed, self.episode_steps, self.segment_steps
+        )
 
     def score(self, out: dict) -> tuple[Tensor, Tensor, dict]:
         """(objective (B,), catch value (B,), logs) of imagined episodes: the catch value is the
@@ -335,12 +367,12 @@ class PolicyTrainer(nn.Module):
         self._check_stage(stage)
         out = self.rollout(frames, states, n_observed)
         objective, value, logs = self.score(out)
-        drive = out["raw"][:, n_observed - 1:]  # (B, T - n_observed, 4): the steps the policy drives
+        drive = out["raw"][:, n_observed - 1 :]  # (B, T - n_observed, 4): the steps the policy drives
         reg = drive.pow(2).mean()
         loss = -objective.mean() + self.action_reg * reg
         logs = {"catch_value": value.mean().item(), "action_reg": reg.item(), **logs}
         if self.smoothness_reg > 0:
-            jerk = out["actions"][:, n_observed - 1:].diff(dim=1).pow(2).mean()  # consecutive commands
+            jerk = out["actions"][:, n_observed - 1 :].diff(dim=1).pow(2).mean()  # consecutive commands
             loss = loss + self.smoothness_reg * jerk
             logs["smoothness"] = jerk.item()
         return loss, logs

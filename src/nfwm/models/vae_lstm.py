@@ -55,8 +55,9 @@ class Encoder(nn.Module):
             self.sizes.append((_conv_out(h), _conv_out(w)))
         h, w = self.sizes[-1]
         if min(h, w) < 1:
-            raise ValueError(f"frames of shape {frame_shape} are too small for the VAE's 3 stride-2 convs "
-                             "(need H, W >= 8)")
+            raise ValueError(
+                f"frames of shape {frame_shape} are too small for the VAE's 3 stride-2 convs (need H, W >= 8)"
+            )
         self.flat = c_in * h * w
         self.mu = nn.Linear(self.flat, latent_dim)
         self.log_var = nn.Linear(self.flat, latent_dim)
@@ -125,9 +126,15 @@ class VAELSTM(WorldModel):
             raise ValueError(f"lstm_loss must be one of {LSTM_LOSSES}, got {lstm_loss!r}")
         if not isinstance(vae_frames_per_sequence, int) or vae_frames_per_sequence < 0:
             raise ValueError(f"vae_frames_per_sequence must be an integer >= 0, got {vae_frames_per_sequence!r}")
-        self.hparams = dict(frame_shape=self.frame_shape, motor_dim=motor_dim, latent_dim=latent_dim,
-                            hidden_dim=hidden_dim, beta=beta, lstm_loss=lstm_loss,
-                            vae_frames_per_sequence=vae_frames_per_sequence)
+        self.hparams = dict(
+            frame_shape=self.frame_shape,
+            motor_dim=motor_dim,
+            latent_dim=latent_dim,
+            hidden_dim=hidden_dim,
+            beta=beta,
+            lstm_loss=lstm_loss,
+            vae_frames_per_sequence=vae_frames_per_sequence,
+        )
         self.latent_dim, self.hidden_dim, self.beta, self.lstm_loss = latent_dim, hidden_dim, float(beta), lstm_loss
         self.vae_frames_per_sequence = vae_frames_per_sequence
         self.encoder = Encoder(self.frame_shape, latent_dim)
@@ -202,8 +209,7 @@ class VAELSTM(WorldModel):
             z_hat.append(state[2])
         return z_seen, torch.stack(z_hat, dim=1)  # (B, n_in, Z), (B, T-1, Z)
 
-    def rollout(self, frames: Tensor, motors: Tensor | None = None, n_observed: int = 3,
-                return_states: bool = False):
+    def rollout(self, frames: Tensor, motors: Tensor | None = None, n_observed: int = 3, return_states: bool = False):
         # WorldModel.rollout's protocol, with encoder and decoder batched over time.
         B, T = self.check_inputs(frames, motors, n_observed)
         _, z_hat = self.latent_rollout(frames, motors, n_observed)

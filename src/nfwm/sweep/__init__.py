@@ -40,7 +40,19 @@ from .jobs import INTERRUPTED, _Context, _is_locked, _start, _try_lock, _usable_
 from .reproduce import SweepResult, _cli, add_arguments, main, reproduce
 from .slurm import SlurmOptions, SlurmRun
 
-__all__ = ["CATCHING_WORLD", "INTERRUPTED", "SWEEP_DEFAULTS", "RunSpec", "SlurmOptions", "SlurmRun", "SweepResult",
-           "add_arguments", "grid", "main", "reproduce", "sweep_settings"]
+__all__ = [
+    "CATCHING_WORLD",
+    "INTERRUPTED",
+    "SWEEP_DEFAULTS",
+    "RunSpec",
+    "SlurmOptions",
+    "SlurmRun",
+    "SweepResult",
+    "add_arguments",
+    "grid",
+    "main",
+    "reproduce",
+    "sweep_settings",
+]
 # The private names above are re-exported for the tests and tools that reach into one run's job.
 __all__ += ["_Context", "_check_names", "_cli", "_is_locked", "_start", "_try_lock", "_usable_cpus"]

@@ -99,11 +99,11 @@ def sweep_settings(preset: dict, name: str = "preset") -> dict:
 def _check_groups(value, where: str) -> list[str]:
     """A list of distinct "experiment/world/model" names (possibly empty), or an NfwmError naming where."""
     if not isinstance(value, (list, tuple)):
-        raise NfwmError(f"{where} must be a list of \"experiment/world/model\" names, got {_describe(value)}")
+        raise NfwmError(f'{where} must be a list of "experiment/world/model" names, got {_describe(value)}')
     for name in value:
         parts = name.split("/") if isinstance(name, str) else []
         if len(parts) != 3 or not all(_NAME.fullmatch(p) for p in parts):
-            raise NfwmError(f"{where}: {name!r} is not an \"experiment/world/model\" name")
+            raise NfwmError(f'{where}: {name!r} is not an "experiment/world/model" name')
     if len(set(value)) != len(value):
         raise NfwmError(f"{where} lists a name twice: {list(value)}")
     return list(value)
@@ -114,8 +114,12 @@ def _allowed_names(key: str) -> tuple[str, ...]:
     from ..models import MODELS
     from ..worlds import WORLD_NAMES
 
-    return {"experiments": tuple(EXPERIMENTS), "prediction_worlds": WORLD_NAMES,
-            "prediction_models": tuple(MODELS), "catching_models": (*MODELS, "physics", "physics_predictor")}[key]
+    return {
+        "experiments": tuple(EXPERIMENTS),
+        "prediction_worlds": WORLD_NAMES,
+        "prediction_models": tuple(MODELS),
+        "catching_models": (*MODELS, "physics", "physics_predictor"),
+    }[key]
 
 
 def grid(preset: dict, seeds: int | None = None, experiments=None, name: str = "preset") -> list[RunSpec]:
@@ -126,13 +130,23 @@ def grid(preset: dict, seeds: int | None = None, experiments=None, name: str = "
     s = sweep_settings(preset, name)
     n_seeds = s["seeds"] if seeds is None else _check_seeds(seeds, "seeds")
     exps = s["experiments"] if experiments is None else _check_names(experiments, "experiments", EXPERIMENTS)
-    groups = [(exp, world, model) for exp in EXPERIMENTS
-              for world in (s["prediction_worlds"] if exp == "prediction" else [CATCHING_WORLD])
-              for model in s[f"{exp}_models"]]
+    groups = [
+        (exp, world, model)
+        for exp in EXPERIMENTS
+        for world in (s["prediction_worlds"] if exp == "prediction" else [CATCHING_WORLD])
+        for model in s[f"{exp}_models"]
+    ]
     unknown = [g for g in s["skip"] if tuple(g.split("/")) not in groups]
     if unknown:
-        raise NfwmError(f"{name}: sweep.skip names {unknown[0]!r}, which is not a run group of the grid "
-                        f"(one of: {', '.join('/'.join(g) for g in groups)})")
+        raise NfwmError(
+            f"{name}: sweep.skip names {unknown[0]!r}, which is not a run group of the grid "
+            f"(one of: {', '.join('/'.join(g) for g in groups)})"
+        )
     skip = {tuple(g.split("/")) for g in s["skip"]}
-    return [RunSpec(exp, world, model, k) for exp in exps for (e, world, model) in groups
-            if e == exp and (e, world, model) not in skip for k in range(n_seeds)]
+    return [
+        RunSpec(exp, world, model, k)
+        for exp in exps
+        for (e, world, model) in groups
+        if e == exp and (e, world, model) not in skip
+        for k in range(n_seeds)
+    ]

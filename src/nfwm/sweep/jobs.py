@@ -90,8 +90,22 @@ class _Context:
 
     def argv(self, spec: RunSpec) -> list[str]:
         """The `nfwm train` command line of one run."""
-        argv = [*self.train_cmd, "--experiment", spec.experiment, "--world", spec.world, "--model", spec.model,
-                "--seed", str(spec.seed), "--preset", self.preset, "--runs", self.runs_dir, "--no-progress"]
+        argv = [
+            *self.train_cmd,
+            "--experiment",
+            spec.experiment,
+            "--world",
+            spec.world,
+            "--model",
+            spec.model,
+            "--seed",
+            str(spec.seed),
+            "--preset",
+            self.preset,
+            "--runs",
+            self.runs_dir,
+            "--no-progress",
+        ]
         for text in self.overrides:
             argv += ["--set", text]
         if self.device:
@@ -131,10 +145,25 @@ def _start(ctx: _Context, spec: RunSpec, lock_fd: int, new_session: bool, extra:
         log.write(f"\n=== {_now()} on {socket.gethostname()}: {shlex.join(argv)}\n".encode())
         log.flush()
         # The lock descriptor is inherited: if this launcher dies, the training keeps its run locked.
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                env=ctx.env(), pass_fds=(lock_fd,), start_new_session=new_session)
-    ctx.log({"event": "start", "run": spec.key, "host": socket.gethostname(), "pid": proc.pid,
-             "executor": ctx.executor, **(extra or {})})
+        proc = subprocess.Popen(
+            argv,
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=ctx.env(),
+            pass_fds=(lock_fd,),
+            start_new_session=new_session,
+        )
+    ctx.log(
+        {
+            "event": "start",
+            "run": spec.key,
+            "host": socket.gethostname(),
+            "pid": proc.pid,
+            "executor": ctx.executor,
+            **(extra or {}),
+        }
+    )
     return _Running(spec, proc, lock_fd, time.monotonic(), log_path)
 
 
@@ -149,7 +178,17 @@ def _end(ctx: _Context, r: _Running, rc: int, stopping: bool, extra: dict | None
         status, why = "interrupted", f"{_exit_text(rc)}, checkpointed: rerun to resume"
     else:
         status, why = "failed", _exit_text(rc)
-    ctx.log({"event": "end", "run": r.spec.key, "status": status, "returncode": rc, "wall_s": round(wall, 3),
-             "log": str(r.log_path), "host": socket.gethostname(), **(extra or {})})
+    ctx.log(
+        {
+            "event": "end",
+            "run": r.spec.key,
+            "status": status,
+            "returncode": rc,
+            "wall_s": round(wall, 3),
+            "log": str(r.log_path),
+            "host": socket.gethostname(),
+            **(extra or {}),
+        }
+    )
     os.close(r.lock_fd)
     return status, why

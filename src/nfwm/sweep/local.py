@@ -82,8 +82,10 @@ def _run_local(ctx: _Context, todo: list[RunSpec], jobs: int, progress: bool, po
             bar.set_postfix(running=len(running), failed=sum(s == "failed" for s in statuses.values()), refresh=False)
             if not pending and waiting and len(running) < jobs and not stop["signum"]:
                 if not announced_wait:
-                    tqdm.write(f"waiting for {len(waiting)} job(s) that another sweep is training: "
-                               f"{', '.join(s.key for s in waiting[:3])}{' ...' if len(waiting) > 3 else ''}")
+                    tqdm.write(
+                        f"waiting for {len(waiting)} job(s) that another sweep is training: "
+                        f"{', '.join(s.key for s in waiting[:3])}{' ...' if len(waiting) > 3 else ''}"
+                    )
                     announced_wait = True
                 pending.extend(waiting)
                 waiting.clear()

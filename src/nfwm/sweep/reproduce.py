@@ -54,8 +54,7 @@ def _write_report(runs_dir: Path) -> dict | None:
     try:
         from ..analysis.report import write_report
     except ImportError as exc:
-        print(f"note: no report written: the report module is not available ({exc}); "
-              f"the runs are in {runs_dir}")
+        print(f"note: no report written: the report module is not available ({exc}); the runs are in {runs_dir}")
         return None
     paths = write_report(runs_dir) or {}
     print(f"report of {runs_dir}:")
@@ -73,10 +72,21 @@ def _write_report(runs_dir: Path) -> dict | None:
     return paths
 
 
-def reproduce(preset: str | Path, runs_dir: str | Path = "runs", seeds: int | None = None,
-              executor: str = "local", jobs: int | None = None, overrides=(), slurm: SlurmOptions | None = None,
-              report: bool = True, experiments=None, device: str | None = None, train_cmd=None,
-              progress: bool = True, poll_s: float | None = None) -> SweepResult:
+def reproduce(
+    preset: str | Path,
+    runs_dir: str | Path = "runs",
+    seeds: int | None = None,
+    executor: str = "local",
+    jobs: int | None = None,
+    overrides=(),
+    slurm: SlurmOptions | None = None,
+    report: bool = True,
+    experiments=None,
+    device: str | None = None,
+    train_cmd=None,
+    progress: bool = True,
+    poll_s: float | None = None,
+) -> SweepResult:
     """Run every unfinished run of the preset's grid, then write the report.
 
     executor "local" trains `jobs` runs at a time (default 1) in subprocesses here; "slurm"
@@ -110,11 +120,24 @@ def reproduce(preset: str | Path, runs_dir: str | Path = "runs", seeds: int | No
     finished = [s for s in specs if is_finished(s.run_dir(runs))]
     # The long catching runs first, so the short prediction runs fill the last workers' tail.
     todo = sorted((s for s in specs if not is_finished(s.run_dir(runs))), key=lambda s: s.experiment != "catching")
-    print(f"sweep of preset {preset}: {len(specs)} runs in {runs}, {len(finished)} finished, {len(todo)} to run"
-          + (f" ({jobs or 1} at a time, {threads} thread(s) each)" if executor == "local" and todo else ""))
-    ctx.log({"event": "sweep_start", "preset": str(preset), "executor": executor, "jobs": jobs,
-             "runs": len(specs), "finished": len(finished), "to_run": len(todo),
-             "overrides": overrides, "host": socket.gethostname(), "pid": os.getpid()})
+    print(
+        f"sweep of preset {preset}: {len(specs)} runs in {runs}, {len(finished)} finished, {len(todo)} to run"
+        + (f" ({jobs or 1} at a time, {threads} thread(s) each)" if executor == "local" and todo else "")
+    )
+    ctx.log(
+        {
+            "event": "sweep_start",
+            "preset": str(preset),
+            "executor": executor,
+            "jobs": jobs,
+            "runs": len(specs),
+            "finished": len(finished),
+            "to_run": len(todo),
+            "overrides": overrides,
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+        }
+    )
     t0 = time.monotonic()
     statuses = {s.key: "finished" for s in finished}
     stopped = 0
@@ -126,10 +149,19 @@ def reproduce(preset: str | Path, runs_dir: str | Path = "runs", seeds: int | No
         else:
             done = {}
     except _Stopped as stop:
-        print("stopped: the submitted Slurm jobs keep running (squeue shows them, scancel stops them); "
-              "run the same command again to wait for them", file=sys.stderr)
-        ctx.log({"event": "sweep_end", "returncode": 128 + stop.signum, "wall_s": round(time.monotonic() - t0, 3),
-                 "pid": os.getpid()})
+        print(
+            "stopped: the submitted Slurm jobs keep running (squeue shows them, scancel stops them); "
+            "run the same command again to wait for them",
+            file=sys.stderr,
+        )
+        ctx.log(
+            {
+                "event": "sweep_end",
+                "returncode": 128 + stop.signum,
+                "wall_s": round(time.monotonic() - t0, 3),
+                "pid": os.getpid(),
+            }
+        )
         return SweepResult(statuses, None, 128 + stop.signum)
     statuses.update(done)
     return _finish(ctx, len(specs), statuses, stopped, t0, report)
@@ -155,17 +187,31 @@ def _finish(ctx: _Context, n_runs: int, statuses: dict, stopped: int, t0: float,
     # Stopped by a signal: the shell's 128 + N, and 143 (requeue-able) for a scheduler's SIGUSR2.
     returncode = (INTERRUPTED if stopped == signal.SIGUSR2 else 128 + stopped) if stopped else int(bool(unfinished))
     counts = {v: sum(1 for s in statuses.values() if s == v) for v in sorted(set(statuses.values()))}
-    print(f"sweep: {n_runs} runs: " + ", ".join(f"{n} {status}" for status, n in counts.items())
-          + f" ({time.monotonic() - t0:.1f} s)")
-    ctx.log({"event": "sweep_end", "returncode": returncode, "counts": counts,
-             "wall_s": round(time.monotonic() - t0, 3), "pid": os.getpid()})
+    print(
+        f"sweep: {n_runs} runs: "
+        + ", ".join(f"{n} {status}" for status, n in counts.items())
+        + f" ({time.monotonic() - t0:.1f} s)"
+    )
+    ctx.log(
+        {
+            "event": "sweep_end",
+            "returncode": returncode,
+            "counts": counts,
+            "wall_s": round(time.monotonic() - t0, 3),
+            "pid": os.getpid(),
+        }
+    )
     paths = None
     if stopped:
-        print(f"stopped by {signal.Signals(stopped).name}: {len(unfinished)} run(s) did not finish; "
-              f"run the same command again to resume them")
+        print(
+            f"stopped by {signal.Signals(stopped).name}: {len(unfinished)} run(s) did not finish; "
+            f"run the same command again to resume them"
+        )
     elif unfinished:
-        print(f"not writing the report: {len(unfinished)} run(s) did not finish; fix them and run the same "
-              f"command again (finished runs are skipped), or `nfwm report {runs}` for a partial report")
+        print(
+            f"not writing the report: {len(unfinished)} run(s) did not finish; fix them and run the same "
+            f"command again (finished runs are skipped), or `nfwm report {runs}` for a partial report"
+        )
     elif report:
         paths = _write_report(runs)
     return SweepResult(statuses, paths, returncode)
@@ -176,39 +222,87 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", required=True, help="quick, paper, or the path of a preset .toml")
     parser.add_argument("--runs", default="runs", help="the runs directory (default: runs)")
     parser.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default: the preset's sweep.seeds)")
-    parser.add_argument("--experiment", action="append", dest="experiments", choices=EXPERIMENTS, default=None,
-                        help="only this experiment (repeatable; default: the preset's sweep.experiments)")
-    parser.add_argument("--executor", choices=("local", "slurm"), default="local",
-                        help="train here (local) or as a Slurm job array (slurm); default: local")
-    parser.add_argument("--jobs", type=int, default=None,
-                        help="local: trainings at a time, sharing the cores (default 1); "
-                             "slurm: at most this many jobs at once (default: no limit)")
-    parser.add_argument("--set", action="append", dest="overrides", default=[], metavar="KEY=VALUE",
-                        help="a config override for every run, e.g. train.steps=100 (repeatable)")
-    parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None,
-                        help="where each run trains (default: the preset's)")
-    parser.add_argument("--train-cmd", default=None, metavar="CMD",
-                        help="the command that trains one run (default: this Python's `-m nfwm train`), "
-                             "e.g. 'apptainer exec nfwm.sif nfwm train'")
+    parser.add_argument(
+        "--experiment",
+        action="append",
+        dest="experiments",
+        choices=EXPERIMENTS,
+        default=None,
+        help="only this experiment (repeatable; default: the preset's sweep.experiments)",
+    )
+    parser.add_argument(
+        "--executor",
+        choices=("local", "slurm"),
+        default="local",
+        help="train here (local) or as a Slurm job array (slurm); default: local",
+    )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="local: trainings at a time, sharing the cores (default 1); "
+        "slurm: at most this many jobs at once (default: no limit)",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        dest="overrides",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a config override for every run, e.g. train.steps=100 (repeatable)",
+    )
+    parser.add_argument(
+        "--device", choices=("auto", "cpu", "cuda"), default=None, help="where each run trains (default: the preset's)"
+    )
+    parser.add_argument(
+        "--train-cmd",
+        default=None,
+        metavar="CMD",
+        help="the command that trains one run (default: this Python's `-m nfwm train`), "
+        "e.g. 'apptainer exec nfwm.sif nfwm train'",
+    )
     parser.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = parser.add_argument_group("slurm (with --executor slurm)")
     g.add_argument("--partition", default=None, help="Slurm partition (default: the cluster's)")
-    g.add_argument("--time-min", type=int, default=None, help="time limit per job in minutes (default 240); "
-                   "a longer run is checkpointed and requeued")
+    g.add_argument(
+        "--time-min",
+        type=int,
+        default=None,
+        help="time limit per job in minutes (default 240); a longer run is checkpointed and requeued",
+    )
     g.add_argument("--gpus", type=int, default=None, help="GPUs per job (default 0)")
     g.add_argument("--cpus", type=int, default=None, help="CPUs per job, also its torch threads (default 1)")
     g.add_argument("--mem-gb", type=float, default=None, help="memory per job in GB (default: the cluster's)")
-    g.add_argument("--sbatch", action="append", default=[], metavar="KEY=VALUE",
-                   help="a further sbatch option, e.g. account=lab or qos=high (repeatable)")
-    g.add_argument("--setup", action="append", default=[], metavar="CMD",
-                   help="a shell line each job runs first, e.g. 'module load cuda' (repeatable)")
-    g.add_argument("--max-timeouts", type=int, default=None,
-                   help="requeues of a job that reaches its time limit (default 10)")
+    g.add_argument(
+        "--sbatch",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a further sbatch option, e.g. account=lab or qos=high (repeatable)",
+    )
+    g.add_argument(
+        "--setup",
+        action="append",
+        default=[],
+        metavar="CMD",
+        help="a shell line each job runs first, e.g. 'module load cuda' (repeatable)",
+    )
+    g.add_argument(
+        "--max-timeouts", type=int, default=None, help="requeues of a job that reaches its time limit (default 10)"
+    )
 
 
-_SLURM_FLAGS = {"partition": "--partition", "time_min": "--time-min", "gpus": "--gpus", "cpus": "--cpus",
-                "mem_gb": "--mem-gb", "sbatch": "--sbatch", "setup": "--setup", "max_timeouts": "--max-timeouts"}
+_SLURM_FLAGS = {
+    "partition": "--partition",
+    "time_min": "--time-min",
+    "gpus": "--gpus",
+    "cpus": "--cpus",
+    "mem_gb": "--mem-gb",
+    "sbatch": "--sbatch",
+    "setup": "--setup",
+    "max_timeouts": "--max-timeouts",
+}
 
 
 def main(args: argparse.Namespace) -> int:
@@ -227,17 +321,28 @@ def main(args: argparse.Namespace) -> int:
     train_cmd = shlex.split(args.train_cmd) if args.train_cmd else None
     if args.train_cmd is not None and not train_cmd:
         raise NfwmError("--train-cmd is empty")
-    result = reproduce(args.preset, args.runs, seeds=args.seeds, executor=args.executor, jobs=args.jobs,
-                       overrides=args.overrides, slurm=opts, report=not args.no_report,
-                       experiments=args.experiments, device=args.device, train_cmd=train_cmd,
-                       progress=not args.no_progress)
+    result = reproduce(
+        args.preset,
+        args.runs,
+        seeds=args.seeds,
+        executor=args.executor,
+        jobs=args.jobs,
+        overrides=args.overrides,
+        slurm=opts,
+        report=not args.no_report,
+        experiments=args.experiments,
+        device=args.device,
+        train_cmd=train_cmd,
+        progress=not args.no_progress,
+    )
     return result.returncode
 
 
 def _cli(argv: list[str] | None = None) -> int:
     """`python -m nfwm.sweep ...`, the same as `nfwm reproduce ...`."""
-    parser = argparse.ArgumentParser(prog="nfwm reproduce",
-                                     description="Every run of a preset's grid, then the report.")
+    parser = argparse.ArgumentParser(
+        prog="nfwm reproduce", description="Every run of a preset's grid, then the report."
+    )
     add_arguments(parser)
     args = parser.parse_args(argv)
     try:

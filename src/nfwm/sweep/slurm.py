@@ -50,13 +50,16 @@ class SlurmOptions:
 
 def _check_slurm_options(o: SlurmOptions) -> None:
     """A one-line NfwmError for an option of a Slurm job out of its range."""
-    for name, value, minimum in (("time_min", o.time_min, 1), ("gpus", o.gpus, 0), ("cpus", o.cpus, 1),
-                                 ("max_timeouts", o.max_timeouts, 0)):
+    for name, value, minimum in (
+        ("time_min", o.time_min, 1),
+        ("gpus", o.gpus, 0),
+        ("cpus", o.cpus, 1),
+        ("max_timeouts", o.max_timeouts, 0),
+    ):
         if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
             raise NfwmError(f"slurm option {name} must be an integer >= {minimum}, got {_describe(value)}")
     if o.mem_gb is not None and not (isinstance(o.mem_gb, (int, float)) and o.mem_gb > 0):
         raise NfwmError(f"slurm option mem_gb must be a number > 0, got {_describe(o.mem_gb)}")
-
 
 
 class _Stopped(Exception):
@@ -156,9 +159,18 @@ class SlurmRun:
                         rc = r.proc.returncode = os.waitstatus_to_exitcode(status)
                         break
                     time.sleep(0.2)
-            self.ctx.log({"event": "end", "run": r.spec.key, "status": "requeued", "returncode": rc,
-                          "wall_s": round(time.monotonic() - r.started, 3), "log": str(r.log_path),
-                          "host": socket.gethostname(), **self._job_ids()})
+            self.ctx.log(
+                {
+                    "event": "end",
+                    "run": r.spec.key,
+                    "status": "requeued",
+                    "returncode": rc,
+                    "wall_s": round(time.monotonic() - r.started, 3),
+                    "log": str(r.log_path),
+                    "host": socket.gethostname(),
+                    **self._job_ids(),
+                }
+            )
             os.close(r.lock_fd)
             self._running = None
         return DelayedSubmission(SlurmRun(self.ctx, self.spec, self.grace_s), *args, **kwargs)
@@ -193,8 +205,9 @@ def _has_accounting() -> bool:
     """Whether sacct works on this cluster. Without accounting it only fails, noisily, so the driver
     then asks submitit nothing that calls it (`_ended`) and tells from squeue which jobs left."""
     try:
-        out = subprocess.run(["sacct", "-n", "-X", "-j", "1", "-o", "JobID"], capture_output=True, text=True,
-                             timeout=60)
+        out = subprocess.run(
+            ["sacct", "-n", "-X", "-j", "1", "-o", "JobID"], capture_output=True, text=True, timeout=60
+        )
         works = out.returncode == 0
     except (OSError, subprocess.TimeoutExpired):
         works = False
@@ -218,15 +231,17 @@ def _ended(job, accounting: bool) -> bool:
 def _squeue_ids() -> set[str] | None:
     """Ids (array tasks expanded) of this user's jobs in the queue, or None if squeue fails."""
     try:
-        out = subprocess.run(["squeue", "-h", "-r", "-o", "%i", "-u", getpass.getuser()],
-                             capture_output=True, text=True, timeout=60)
+        out = subprocess.run(
+            ["squeue", "-h", "-r", "-o", "%i", "-u", getpass.getuser()], capture_output=True, text=True, timeout=60
+        )
     except (OSError, subprocess.TimeoutExpired):
         return None
     return set(out.stdout.split()) if out.returncode == 0 else None
 
 
-def _run_slurm(ctx: _Context, todo: list[RunSpec], opts: SlurmOptions, jobs: int | None,
-               progress: bool, poll_s: float) -> tuple[dict, int]:
+def _run_slurm(
+    ctx: _Context, todo: list[RunSpec], opts: SlurmOptions, jobs: int | None, progress: bool, poll_s: float
+) -> tuple[dict, int]:
     """Submit the unfinished runs as a job array and wait; returns ({run key: status}, 0)."""
     from tqdm import tqdm
 
@@ -248,8 +263,17 @@ def _run_slurm(ctx: _Context, todo: list[RunSpec], opts: SlurmOptions, jobs: int
     def settle(key: str, status: str, why: str = "", log: str = "", job=None) -> None:
         statuses[key] = status
         if job is not None:  # the job died outside the training, so it could not log its end
-            ctx.log({"event": "end", "run": key, "status": status, "why": why, "log": log,
-                     "slurm_job": job.job_id, "by": "driver"})
+            ctx.log(
+                {
+                    "event": "end",
+                    "run": key,
+                    "status": status,
+                    "why": why,
+                    "log": log,
+                    "slurm_job": job.job_id,
+                    "by": "driver",
+                }
+            )
         if status not in ("done", "finished"):
             tqdm.write(f"{status.upper()} {key} ({why}): see {log}", file=sys.stderr)
         bar.update()
@@ -266,8 +290,10 @@ def _run_slurm(ctx: _Context, todo: list[RunSpec], opts: SlurmOptions, jobs: int
                 continue
             submitted = _submit(ctx, executor, ready)
             array_id = next(iter(submitted.values())).job_id.split("_")[0]
-            tqdm.write(f"submitted {len(submitted)} job(s) as Slurm job array {array_id} "
-                       f"(logs in {Path(executor.folder).parent}); waiting")
+            tqdm.write(
+                f"submitted {len(submitted)} job(s) as Slurm job array {array_id} "
+                f"(logs in {Path(executor.folder).parent}); waiting"
+            )
             queue += _wait(submitted, accounting, settle, show, poll_s)
     except KeyboardInterrupt:
         raise _Stopped(stopped_by[0] if stopped_by else signal.SIGINT) from None

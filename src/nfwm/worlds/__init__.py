@@ -1,8 +1,8 @@
 """The worlds of the paper, each a parameter dataclass plus pure batched functions.
 
-    ballistic   one ball under gravity, 32 x 32 (Experiment 1)
-    puck        a puck with friction bouncing in a box, 32 x 32 (Experiment 1)
-    arm         a two-link EPH arm catching a falling ball, 120 x 45 (Experiments 2-3)
+ballistic   one ball under gravity, 32 x 32 (Experiment 1)
+puck        a puck with friction bouncing in a box, 32 x 32 (Experiment 1)
+arm         a two-link EPH arm catching a falling ball, 120 x 45 (Experiments 2-3)
 """
 
 from __future__ import annotations

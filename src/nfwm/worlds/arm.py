@@ -80,9 +80,14 @@ INTEGRATORS = ("rk4", "euler")
 
 # Per-joint fields hold (shoulder, elbow).
 _JOINT_FIELDS = (
-    "joint_limit_rad", "equilibrium_centre_rad", "equilibrium_half_range_rad",
-    "stiffness_min_nm_per_rad", "stiffness_max_nm_per_rad",
-    "damping_min_nms_per_rad", "damping_max_nms_per_rad", "rest_angles_rad",
+    "joint_limit_rad",
+    "equilibrium_centre_rad",
+    "equilibrium_half_range_rad",
+    "stiffness_min_nm_per_rad",
+    "stiffness_max_nm_per_rad",
+    "damping_min_nms_per_rad",
+    "damping_max_nms_per_rad",
+    "rest_angles_rad",
 )
 
 
@@ -181,48 +186,118 @@ class ArmParams:
             ok = ok and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)
             check(ok, name, v, "a pair (shoulder, elbow) of finite numbers")
             object.__setattr__(self, name, tuple(float(x) for x in v))  # TOML gives lists
-        check_positive(self, "field_height_m", "upper_arm_length_m", "forearm_length_m", "upper_arm_mass_kg",
-                       "forearm_mass_kg", "dt_s", "catch_radius_m", "soft_catch_sigma_m", "arm_sigma_m",
-                       "ball_sigma_m", "mask_threshold", "babble_time_constant_steps", "catch_line_height_m",
-                       "ball_start_height_m")
-        check_nonnegative(self, "upper_arm_com_m", "forearm_com_m", "upper_arm_inertia_kg_m2",
-                          "forearm_inertia_kg_m2", "gravity_m_per_s2", "rest_spread_rad", "ball_x_range_m",
-                          "ball_max_speed_x_m_per_s", "ball_max_speed_down_m_per_s", "babble_std",
-                          "ball_start_height_spread_m")
+        check_positive(
+            self,
+            "field_height_m",
+            "upper_arm_length_m",
+            "forearm_length_m",
+            "upper_arm_mass_kg",
+            "forearm_mass_kg",
+            "dt_s",
+            "catch_radius_m",
+            "soft_catch_sigma_m",
+            "arm_sigma_m",
+            "ball_sigma_m",
+            "mask_threshold",
+            "babble_time_constant_steps",
+            "catch_line_height_m",
+            "ball_start_height_m",
+        )
+        check_nonnegative(
+            self,
+            "upper_arm_com_m",
+            "forearm_com_m",
+            "upper_arm_inertia_kg_m2",
+            "forearm_inertia_kg_m2",
+            "gravity_m_per_s2",
+            "rest_spread_rad",
+            "ball_x_range_m",
+            "ball_max_speed_x_m_per_s",
+            "ball_max_speed_down_m_per_s",
+            "babble_std",
+            "ball_start_height_spread_m",
+        )
         check(self.mask_threshold < 1, "mask_threshold", self.mask_threshold, "in (0, 1)")
-        check(self.upper_arm_com_m <= self.upper_arm_length_m, "upper_arm_com_m", self.upper_arm_com_m,
-              f"<= upper_arm_length_m ({self.upper_arm_length_m})")
-        check(self.forearm_com_m <= self.forearm_length_m, "forearm_com_m", self.forearm_com_m,
-              f"<= forearm_length_m ({self.forearm_length_m})")
-        for name in ("stiffness_min_nm_per_rad", "stiffness_max_nm_per_rad", "damping_min_nms_per_rad",
-                     "damping_max_nms_per_rad", "equilibrium_half_range_rad"):
+        check(
+            self.upper_arm_com_m <= self.upper_arm_length_m,
+            "upper_arm_com_m",
+            self.upper_arm_com_m,
+            f"<= upper_arm_length_m ({self.upper_arm_length_m})",
+        )
+        check(
+            self.forearm_com_m <= self.forearm_length_m,
+            "forearm_com_m",
+            self.forearm_com_m,
+            f"<= forearm_length_m ({self.forearm_length_m})",
+        )
+        for name in (
+            "stiffness_min_nm_per_rad",
+            "stiffness_max_nm_per_rad",
+            "damping_min_nms_per_rad",
+            "damping_max_nms_per_rad",
+            "equilibrium_half_range_rad",
+        ):
             check(min(getattr(self, name)) >= 0, name, getattr(self, name), "a pair of numbers >= 0")
-        for lo, hi in (("stiffness_min_nm_per_rad", "stiffness_max_nm_per_rad"),
-                       ("damping_min_nms_per_rad", "damping_max_nms_per_rad")):
-            check(all(a <= b for a, b in zip(getattr(self, lo), getattr(self, hi))), lo, getattr(self, lo),
-                  f"<= {hi} {getattr(self, hi)} joint by joint")
+        for lo, hi in (
+            ("stiffness_min_nm_per_rad", "stiffness_max_nm_per_rad"),
+            ("damping_min_nms_per_rad", "damping_max_nms_per_rad"),
+        ):
+            check(
+                all(a <= b for a, b in zip(getattr(self, lo), getattr(self, hi))),
+                lo,
+                getattr(self, lo),
+                f"<= {hi} {getattr(self, hi)} joint by joint",
+            )
         # The hand-in-field guarantee (module docstring): both bounds are exact at a corner
         # of the joint-limit box when limit1 <= pi/2 and limit1 + limit2 <= pi.
         a1, a2 = self.joint_limit_rad
         check(0 < a1 <= math.pi / 2, "joint_limit_rad", self.joint_limit_rad, "a shoulder limit in (0, pi/2]")
-        check(0 < a2 and a1 + a2 <= math.pi, "joint_limit_rad", self.joint_limit_rad,
-              "an elbow limit > 0 with shoulder + elbow <= pi")
+        check(
+            0 < a2 and a1 + a2 <= math.pi,
+            "joint_limit_rad",
+            self.joint_limit_rad,
+            "an elbow limit > 0 with shoulder + elbow <= pi",
+        )
         l1, l2 = self.upper_arm_length_m, self.forearm_length_m
         lowest = l1 * math.cos(a1) + l2 * math.cos(a1 + a2)
-        check(lowest >= 0, "joint_limit_rad", self.joint_limit_rad,
-              f"limits that keep the hand above the floor (lowest hand height {lowest:.3f} m)")
-        check(l1 + l2 <= self.top_m, "forearm_length_m", self.forearm_length_m,
-              f"short enough that the reach l1 + l2 fits under the field's top ({self.top_m:.3f} m)")
-        check(l1 + l2 <= self.half_width_m, "forearm_length_m", self.forearm_length_m,
-              f"short enough that the reach l1 + l2 fits in half the field's width ({self.half_width_m:.3f} m)")
+        check(
+            lowest >= 0,
+            "joint_limit_rad",
+            self.joint_limit_rad,
+            f"limits that keep the hand above the floor (lowest hand height {lowest:.3f} m)",
+        )
+        check(
+            l1 + l2 <= self.top_m,
+            "forearm_length_m",
+            self.forearm_length_m,
+            f"short enough that the reach l1 + l2 fits under the field's top ({self.top_m:.3f} m)",
+        )
+        check(
+            l1 + l2 <= self.half_width_m,
+            "forearm_length_m",
+            self.forearm_length_m,
+            f"short enough that the reach l1 + l2 fits in half the field's width ({self.half_width_m:.3f} m)",
+        )
         highest = self.ball_start_height_m + self.ball_start_height_spread_m
-        check(highest <= self.top_m, "ball_start_height_m", self.ball_start_height_m,
-              f"low enough that start height + spread ({highest:.3f} m) is under the field's top ({self.top_m:.3f} m)")
+        check(
+            highest <= self.top_m,
+            "ball_start_height_m",
+            self.ball_start_height_m,
+            f"low enough that start height + spread ({highest:.3f} m) is under the field's top ({self.top_m:.3f} m)",
+        )
         lowest_start = self.ball_start_height_m - self.ball_start_height_spread_m
-        check(self.catch_line_height_m < lowest_start, "catch_line_height_m", self.catch_line_height_m,
-              f"under the lowest start height ({lowest_start:.3f} m)")
-        check(self.ball_x_range_m + self.ball_max_speed_x_m_per_s * self.dt_s * self.episode_steps <= self.half_width_m,
-              "ball_x_range_m", self.ball_x_range_m, "small enough that the ball stays inside the field's width")
+        check(
+            self.catch_line_height_m < lowest_start,
+            "catch_line_height_m",
+            self.catch_line_height_m,
+            f"under the lowest start height ({lowest_start:.3f} m)",
+        )
+        check(
+            self.ball_x_range_m + self.ball_max_speed_x_m_per_s * self.dt_s * self.episode_steps <= self.half_width_m,
+            "ball_x_range_m",
+            self.ball_x_range_m,
+            "small enough that the ball stays inside the field's width",
+        )
 
     @property
     def px_per_m(self) -> float:
@@ -294,8 +369,13 @@ def _mass_matrix(theta2: Tensor, params: ArmParams) -> tuple[Tensor, Tensor, Ten
     cos2 = torch.cos(theta2)
     m22 = p.forearm_inertia_kg_m2 + m2 * c2**2
     m12 = m22 + m2 * l1 * c2 * cos2
-    m11 = (p.upper_arm_inertia_kg_m2 + p.upper_arm_mass_kg * p.upper_arm_com_m**2
-           + m22 + m2 * l1**2 + 2 * m2 * l1 * c2 * cos2)
+    m11 = (
+        p.upper_arm_inertia_kg_m2
+        + p.upper_arm_mass_kg * p.upper_arm_com_m**2
+        + m22
+        + m2 * l1**2
+        + 2 * m2 * l1 * c2 * cos2
+    )
     return m11, m12, m22
 
 
@@ -404,8 +484,9 @@ def step(state: Tensor, action: Tensor, params: ArmParams) -> Tensor:
     nx, ny, nvy = bx + bvx * dt, by + bvy * dt - 0.5 * g * dt * dt, bvy - g * dt
     landed = ny <= 0
     zero = torch.zeros_like(ny)
-    free = torch.stack([nx, torch.where(landed, zero, ny), torch.where(landed, zero, bvx),
-                        torch.where(landed, zero, nvy)], dim=-1)  # (B, 4)
+    free = torch.stack(
+        [nx, torch.where(landed, zero, ny), torch.where(landed, zero, bvx), torch.where(landed, zero, nvy)], dim=-1
+    )  # (B, 4)
     # The catch test on the new state; a caught ball rides on the hand from then on.
     moved = torch.cat([q, state[:, 4:]], dim=-1)  # (B, 9) the new arm (for joints and hand_velocity)
     hand = joints(moved, params)[:, 2]  # (B, 2)
@@ -437,14 +518,14 @@ def layers(state: Tensor, params: ArmParams) -> Tensor:
     px = to_pixels(joints(state, params), params)  # (B, 3, 2) shoulder, elbow, hand
     links = render.segments(px[:, 0:2], px[:, 1:3], params.arm_sigma_m * s, H, W)  # (B, 2, H, W)
     arm = render.union(links, dim=1)  # (B, H, W)
-    ball = render.points(to_pixels(state[:, BALL_X:BALL_Y + 1], params), params.ball_sigma_m * s, H, W)  # (B, H, W)
+    ball = render.points(to_pixels(state[:, BALL_X : BALL_Y + 1], params), params.ball_sigma_m * s, H, W)  # (B, H, W)
     return torch.stack([arm, ball], dim=1)
 
 
 def positions(state: Tensor, params: ArmParams) -> Tensor:
     """(B, 2, 2) pixel (x, y) of the arm's hand and of the ball."""
     hand = joints(state, params)[:, 2]  # (B, 2)
-    return to_pixels(torch.stack([hand, state[:, BALL_X:BALL_Y + 1]], dim=1), params)
+    return to_pixels(torch.stack([hand, state[:, BALL_X : BALL_Y + 1]], dim=1), params)
 
 
 def caught(state: Tensor) -> Tensor:
@@ -468,7 +549,7 @@ def soft_catch_trace(states: Tensor, params: ArmParams) -> Tensor:
     B, T, S = states.shape
     flat = states.reshape(B * T, S)
     hand = joints(flat, params)[:, 2].reshape(B, T, 2)
-    d2 = ((hand - states[..., BALL_X:BALL_Y + 1]) ** 2).sum(-1)  # (B, T)
+    d2 = ((hand - states[..., BALL_X : BALL_Y + 1]) ** 2).sum(-1)  # (B, T)
     window = in_range(states, params) | caught(states)  # (B, T)
     proximity = torch.exp(-d2 / (2 * params.soft_catch_sigma_m**2)) * window.to(states.dtype)  # (B, T)
     return proximity.cummax(dim=1).values
@@ -495,7 +576,7 @@ def soft_catch_log_score(states: Tensor, params: ArmParams) -> Tensor:
     not vanish for a ball far from the hand; -inf for a trajectory that never reaches the window."""
     B, T, S = states.shape
     hand = joints(states.reshape(B * T, S), params)[:, 2].reshape(B, T, 2)
-    d2 = ((hand - states[..., BALL_X:BALL_Y + 1]) ** 2).sum(-1)  # (B, T)
+    d2 = ((hand - states[..., BALL_X : BALL_Y + 1]) ** 2).sum(-1)  # (B, T)
     window = in_range(states, params) | caught(states)  # (B, T)
     log_proximity = torch.where(window, -d2 / (2 * params.soft_catch_sigma_m**2), torch.full_like(d2, -math.inf))
     return log_proximity.max(dim=1).values
@@ -504,8 +585,9 @@ def soft_catch_log_score(states: Tensor, params: ArmParams) -> Tensor:
 # ----------------------------------------------------------------------------- action sources
 
 
-def ornstein_uhlenbeck(batch: int, steps: int, dim: int, time_constant_steps: float, generator: torch.Generator,
-                       std: float = 1.0) -> Tensor:
+def ornstein_uhlenbeck(
+    batch: int, steps: int, dim: int, time_constant_steps: float, generator: torch.Generator, std: float = 1.0
+) -> Tensor:
     """(B, T, dim) Ornstein-Uhlenbeck noise of stationary std `std` and correlation time
     `time_constant_steps`, started from its stationary law. Deterministic given the generator."""
     a = math.exp(-1.0 / time_constant_steps)
@@ -543,13 +625,18 @@ def inverse_kinematics(target: Tensor, params: ArmParams) -> tuple[Tensor, Tenso
     lim = torch.tensor(params.joint_limit_rad, dtype=target.dtype, device=target.device)
     theta = torch.maximum(torch.minimum(torch.stack([theta1, theta2], dim=-1), lim), -lim)  # (..., 2, 2)
     phi = theta[..., 0] + theta[..., 1]
-    hand = torch.stack([l1 * torch.sin(theta[..., 0]) + l2 * torch.sin(phi),
-                        l1 * torch.cos(theta[..., 0]) + l2 * torch.cos(phi)], dim=-1)  # (..., 2, 2)
+    hand = torch.stack(
+        [l1 * torch.sin(theta[..., 0]) + l2 * torch.sin(phi), l1 * torch.cos(theta[..., 0]) + l2 * torch.cos(phi)],
+        dim=-1,
+    )  # (..., 2, 2)
     return theta, (hand - target[..., None, :]).norm(dim=-1)
 
 
 def scripted_catch_controller(
-    params: ArmParams, heights: int = 16, preferred_height_m: float = 0.4, lead_m: float = 0.05,
+    params: ArmParams,
+    heights: int = 16,
+    preferred_height_m: float = 0.4,
+    lead_m: float = 0.05,
     travel_cost: float = 0.05,
 ) -> Callable[[int, Tensor, Tensor], Tensor]:
     """A controller that reads the true state and puts the hand where the ball will pass.
@@ -613,8 +700,10 @@ class ArmWorld(World):
             raise ValueError(f"state must have shape (B, {STATE_DIM}), got {tuple(state.shape)}")
         if not isinstance(action, torch.Tensor) or tuple(action.shape) != (B, 4) or action.dtype != state.dtype:
             got = tuple(action.shape) if isinstance(action, torch.Tensor) else type(action).__name__
-            raise ValueError(f"action must be a {state.dtype} tensor of shape (B, 4) with B={B}, got {got}"
-                             + (f" {action.dtype}" if isinstance(action, torch.Tensor) else ""))
+            raise ValueError(
+                f"action must be a {state.dtype} tensor of shape (B, 4) with B={B}, got {got}"
+                + (f" {action.dtype}" if isinstance(action, torch.Tensor) else "")
+            )
         return step(state, action, self.params)
 
     def layers(self, state):

@@ -68,10 +68,18 @@ class BallisticParams:
         check_positive_int(self, "height", "width", "episode_steps")
         check_positive(self, "dt_steps", "ball_sigma_px", "mask_threshold")
         check_nonnegative(self, "gravity_px_per_step2", "max_speed_x_px_per_step", "margin_px")
-        check(self.min_speed_y_px_per_step <= self.max_speed_y_px_per_step, "min_speed_y_px_per_step",
-              self.min_speed_y_px_per_step, f"<= max_speed_y_px_per_step ({self.max_speed_y_px_per_step})")
-        check(2 * self.margin_px < min(self.height, self.width) - 1, "margin_px", self.margin_px,
-              "less than half the field size")
+        check(
+            self.min_speed_y_px_per_step <= self.max_speed_y_px_per_step,
+            "min_speed_y_px_per_step",
+            self.min_speed_y_px_per_step,
+            f"<= max_speed_y_px_per_step ({self.max_speed_y_px_per_step})",
+        )
+        check(
+            2 * self.margin_px < min(self.height, self.width) - 1,
+            "margin_px",
+            self.margin_px,
+            "less than half the field size",
+        )
         check(self.mask_threshold < 1, "mask_threshold", self.mask_threshold, "in (0, 1)")
 
 
@@ -106,13 +114,16 @@ def initial_state(params: BallisticParams, batch: int, generator: torch.Generato
     accepted, count = [], 0
     for _ in range(10_000):
         u = torch.rand(chunk, 4, generator=generator)
-        cand = torch.stack([
-            lo + u[:, 0] * (params.width - 1 - 2 * lo),
-            lo + u[:, 1] * (params.height - 1 - 2 * lo),
-            (2 * u[:, 2] - 1) * params.max_speed_x_px_per_step,
-            params.min_speed_y_px_per_step
-            + u[:, 3] * (params.max_speed_y_px_per_step - params.min_speed_y_px_per_step),
-        ], dim=-1)
+        cand = torch.stack(
+            [
+                lo + u[:, 0] * (params.width - 1 - 2 * lo),
+                lo + u[:, 1] * (params.height - 1 - 2 * lo),
+                (2 * u[:, 2] - 1) * params.max_speed_x_px_per_step,
+                params.min_speed_y_px_per_step
+                + u[:, 3] * (params.max_speed_y_px_per_step - params.min_speed_y_px_per_step),
+            ],
+            dim=-1,
+        )
         keep = cand[in_view(cand, params)]
         accepted.append(keep)
         count += len(keep)

@@ -70,8 +70,9 @@ class Rollout:
     caught: Tensor | None = None  # (B, T) bool, the catch event has happened by step t (arm only)
 
     def to(self, device) -> Rollout:
-        return Rollout(**{f.name: (None if (v := getattr(self, f.name)) is None else v.to(device))
-                          for f in fields(self)})
+        return Rollout(
+            **{f.name: (None if (v := getattr(self, f.name)) is None else v.to(device)) for f in fields(self)}
+        )
 
     def __getitem__(self, index) -> Rollout:
         return Rollout(**{f.name: (None if (v := getattr(self, f.name)) is None else v[index]) for f in fields(self)})
@@ -151,8 +152,9 @@ class World:
             elif actions is not None:
                 action = actions[:, t]  # (B, M)
             else:
-                raise ValueError(f"world {self.name!r} needs actions: a (B, T, {self.action_dim}) tensor "
-                                 "or a controller")
+                raise ValueError(
+                    f"world {self.name!r} needs actions: a (B, T, {self.action_dim}) tensor or a controller"
+                )
             if action is not None:
                 motors.append(action)
             if t + 1 < steps:

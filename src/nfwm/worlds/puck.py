@@ -69,13 +69,21 @@ class PuckParams:
         check_positive_int(self, "height", "width")
         check_positive(self, "dt_steps", "puck_sigma_px", "mask_threshold")
         check_nonnegative(self, "friction_per_step", "min_speed_px_per_step", "max_speed_px_per_step", "wall_px")
-        check(self.min_speed_px_per_step <= self.max_speed_px_per_step, "min_speed_px_per_step",
-              self.min_speed_px_per_step, f"<= max_speed_px_per_step ({self.max_speed_px_per_step})")
+        check(
+            self.min_speed_px_per_step <= self.max_speed_px_per_step,
+            "min_speed_px_per_step",
+            self.min_speed_px_per_step,
+            f"<= max_speed_px_per_step ({self.max_speed_px_per_step})",
+        )
         span = min(self.height, self.width) - 1 - 2 * self.wall_px
         check(span > 0, "wall_px", self.wall_px, "less than half the field size")
         # One step may cross at most one wall per axis for the reflection to be exact.
-        check(self.max_speed_px_per_step * self.dt_steps < span, "max_speed_px_per_step",
-              self.max_speed_px_per_step, f"< the box size per step ({span} px)")
+        check(
+            self.max_speed_px_per_step * self.dt_steps < span,
+            "max_speed_px_per_step",
+            self.max_speed_px_per_step,
+            f"< the box size per step ({span} px)",
+        )
         check(self.mask_threshold < 1, "mask_threshold", self.mask_threshold, "in (0, 1)")
 
 
@@ -110,12 +118,15 @@ def initial_state(params: PuckParams, batch: int, generator: torch.Generator) ->
     w = params.wall_px
     angle = 2 * math.pi * u[:, 2]
     speed = params.min_speed_px_per_step + u[:, 3] * (params.max_speed_px_per_step - params.min_speed_px_per_step)
-    return torch.stack([
-        w + u[:, 0] * (params.width - 1 - 2 * w),
-        w + u[:, 1] * (params.height - 1 - 2 * w),
-        speed * torch.cos(angle),
-        speed * torch.sin(angle),
-    ], dim=-1)
+    return torch.stack(
+        [
+            w + u[:, 0] * (params.width - 1 - 2 * w),
+            w + u[:, 1] * (params.height - 1 - 2 * w),
+            speed * torch.cos(angle),
+            speed * torch.sin(angle),
+        ],
+        dim=-1,
+    )
 
 
 def layers(state: Tensor, params: PuckParams) -> Tensor:

@@ -98,13 +98,48 @@ from .stages import completed, run_stage, stage_config, timed, world_model_confi
 
 # The names this package has always offered (tests, bench scripts and docs import them from here).
 __all__ = [
-    "BALL_REMOVED_X_M", "CATCH_TEST_SEED", "EVAL_BATCH", "PHYSICS", "PHYSICS_MODELS", "PHYSICS_PREDICTOR",
-    "VALIDATION_EPISODES_SEED", "WORLD_MODELS", "CatchPredictorSettings", "CatchingSettings", "EpisodeStarts",
-    "ExploratoryController", "LabelledViews", "PolicySettings", "action_diversity", "auc", "ball_probe",
-    "blind_mse", "catch_accuracy", "catch_rate", "catch_targets", "check_config", "completed", "deploy",
-    "episode_starts", "evaluation_starts", "exploratory_episodes", "hold_command", "imagined_catch_prob",
-    "policy_diagnostics", "policy_kwargs", "predictor_episodes", "replay", "run", "run_stage", "settings",
-    "stage_config", "starts_of", "views_of", "with_hold", "without_ball", "world_model_config",
+    "BALL_REMOVED_X_M",
+    "CATCH_TEST_SEED",
+    "EVAL_BATCH",
+    "PHYSICS",
+    "PHYSICS_MODELS",
+    "PHYSICS_PREDICTOR",
+    "VALIDATION_EPISODES_SEED",
+    "WORLD_MODELS",
+    "CatchPredictorSettings",
+    "CatchingSettings",
+    "EpisodeStarts",
+    "ExploratoryController",
+    "LabelledViews",
+    "PolicySettings",
+    "action_diversity",
+    "auc",
+    "ball_probe",
+    "blind_mse",
+    "catch_accuracy",
+    "catch_rate",
+    "catch_targets",
+    "check_config",
+    "completed",
+    "deploy",
+    "episode_starts",
+    "evaluation_starts",
+    "exploratory_episodes",
+    "hold_command",
+    "imagined_catch_prob",
+    "policy_diagnostics",
+    "policy_kwargs",
+    "predictor_episodes",
+    "replay",
+    "run",
+    "run_stage",
+    "settings",
+    "stage_config",
+    "starts_of",
+    "views_of",
+    "with_hold",
+    "without_ball",
+    "world_model_config",
 ]
 
 
@@ -123,34 +158,60 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     predictor, cp_out = None, None
     if scorer == "catch_predictor":
         predictor, cp_out, wall["data_catch_test"], wall["catch_predictor"] = catch_predictor_stage(
-            cfg, cp_cfg, s.catch_predictor, world, world_model, run_dir / "catch_predictor", device, progress)
+            cfg, cp_cfg, s.catch_predictor, world, world_model, run_dir / "catch_predictor", device, progress
+        )
 
     # ---- stage 3: the policy inside the frozen simulator ------------------------------------
     po_cfg = policy_config(cfg, s.policy, scorer, T, upstream=cp_cfg if predictor is not None else wm_cfg)
     simulator = PhysicsSimulator(world) if world_model is None else WorldModelSimulator(world_model)
     starts = evaluation_starts(world, s.eval_episodes, s.eval_episodes_seed).to(device)
-    (trainer, policy_dir, restarts), wall["policy"] = timed(lambda: policy_stage(
-        cfg, po_cfg, s.policy, world, simulator, predictor, scorer, starts, run_dir, device, progress))
+    (trainer, policy_dir, restarts), wall["policy"] = timed(
+        lambda: policy_stage(
+            cfg, po_cfg, s.policy, world, simulator, predictor, scorer, starts, run_dir, device, progress
+        )
+    )
 
     # ---- deployment in the real simulator, without fine-tuning ------------------------------
     (deployed, scripted), wall["deploy"] = timed(lambda: deploy_policy(world, trainer, starts, n_obs, device))
     po_out = policy_summary(trainer, policy_dir, restarts, scorer)
-    diagnostics = policy_diagnostics(world, world_model, predictor, deployed, test, n_obs, device,
-                                     None if wm_out is None else wm_out["test_blind_mse"])
+    diagnostics = policy_diagnostics(
+        world,
+        world_model,
+        predictor,
+        deployed,
+        test,
+        n_obs,
+        device,
+        None if wm_out is None else wm_out["test_blind_mse"],
+    )
     diagnostics["imagined_vs_real"] = imagined_vs_real(po_out["curve"])
 
     # ---- rollouts.npz, then metrics.json (last) ---------------------------------------------
     atomic_savez(run_dir / "rollouts.npz", **rollout_arrays(test, world_model, n_obs, s, deployed, device))
     out = {
-        "experiment": cfg.experiment, "world": cfg.world, "model": cfg.model.name, "seed": cfg.seed,
-        "preset": cfg.preset, "n_observed": n_obs, "episode_steps": T, "frame": list(world.frame_shape[1:]),
-        "catch_rate": catch_rate(deployed), "n_episodes": int(len(starts)),
+        "experiment": cfg.experiment,
+        "world": cfg.world,
+        "model": cfg.model.name,
+        "seed": cfg.seed,
+        "preset": cfg.preset,
+        "n_observed": n_obs,
+        "episode_steps": T,
+        "frame": list(world.frame_shape[1:]),
+        "catch_rate": catch_rate(deployed),
+        "n_episodes": int(len(starts)),
         "n_caught": int(deployed.caught[:, -1].sum()),
         "eval_episodes_seed": s.eval_episodes_seed,
-        "references": {"scripted_catch_rate": catch_rate(scripted),
-                       "untrained_policy_catch_rate": restarts[trainer.restart]["initial"]["real_catch_rate"]},
-        "world_model": wm_out, "catch_predictor": cp_out, "policy": po_out, "diagnostics": diagnostics,
-        "wall_time_s": wall, "device": str(device), "config": to_dict(cfg),
+        "references": {
+            "scripted_catch_rate": catch_rate(scripted),
+            "untrained_policy_catch_rate": restarts[trainer.restart]["initial"]["real_catch_rate"],
+        },
+        "world_model": wm_out,
+        "catch_predictor": cp_out,
+        "policy": po_out,
+        "diagnostics": diagnostics,
+        "wall_time_s": wall,
+        "device": str(device),
+        "config": to_dict(cfg),
     }
     atomic_write_json(run_dir / "metrics.json", out)
     return out

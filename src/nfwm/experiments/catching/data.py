@@ -48,8 +48,9 @@ class ExploratoryController:
 
     MODES = ("babble", "scripted", "offset", "hold")
 
-    def __init__(self, params: arm.ArmParams, batch: int, steps: int, generator: torch.Generator,
-                 s: CatchPredictorSettings):
+    def __init__(
+        self, params: arm.ArmParams, batch: int, steps: int, generator: torch.Generator, s: CatchPredictorSettings
+    ):
         u = torch.rand(batch, 4, generator=generator)
         p = torch.tensor([s.mix_babble, s.mix_scripted, s.mix_offset, s.mix_hold])
         edges = torch.cumsum(p / p.sum(), 0)  # (4,)
@@ -97,14 +98,14 @@ def replay(world: World, rollout: Rollout, ball: Tensor) -> Rollout:
     ball (N, 4): the start x, y (m), vx, vy (m/s) of each replay's ball. The commands are
     replayed open loop, so in a replay they no longer depend on where the ball is."""
     state = rollout.states[:, 0].clone()  # (N, S)
-    state[:, arm.BALL_X:arm.BALL_VY + 1] = ball
+    state[:, arm.BALL_X : arm.BALL_VY + 1] = ball
     state[:, arm.CAUGHT] = 0.0
     return world.simulate(len(state), rollout.states.shape[1], torch.Generator(), actions=rollout.motors, state=state)
 
 
 def without_ball(world: World, rollout: Rollout) -> Rollout:
     """The same arm motion with the ball out of the scene (label 0 at every step)."""
-    ball = rollout.states[:, 0, arm.BALL_X:arm.BALL_VY + 1].clone()  # (N, 4)
+    ball = rollout.states[:, 0, arm.BALL_X : arm.BALL_VY + 1].clone()  # (N, 4)
     ball[:, 0], ball[:, 2] = BALL_REMOVED_X_M, 0.0
     return replay(world, rollout, ball)
 
@@ -117,7 +118,7 @@ def predictor_episodes(world: World, n: int, seed: int, n_observed: int, s: Catc
     parts = [episodes]
     gen = torch.Generator().manual_seed(int(seed) + 1)
     for _ in range(s.counterfactual_balls):
-        ball = world.initial_state(n, gen)[:, arm.BALL_X:arm.BALL_VY + 1]  # (n, 4) re-drawn balls
+        ball = world.initial_state(n, gen)[:, arm.BALL_X : arm.BALL_VY + 1]  # (n, 4) re-drawn balls
         parts.append(replay(world, episodes, ball))
     n_removed = round(s.ball_removed_fraction * n)
     if n_removed:
@@ -150,7 +151,7 @@ def deploy(world: World, controller, starts: Tensor) -> Rollout:
     episodes (a controller with memory starts afresh at t = 0 of each batch)."""
     parts = []
     for i in range(0, len(starts), EVAL_BATCH):
-        s = starts[i:i + EVAL_BATCH]
+        s = starts[i : i + EVAL_BATCH]
         parts.append(world.simulate(len(s), world.params.episode_steps, torch.Generator(), actions=controller, state=s))
     return datasets.cat_rollouts(parts)
 
@@ -160,8 +161,9 @@ def catch_rate(rollout: Rollout) -> float:
     return float(rollout.caught[:, -1].float().mean())
 
 
-def catch_targets(world: World, rollout: Rollout, target: str, sigma_m: float = 0.0,
-                  catch_weight: float = 0.0) -> Tensor:
+def catch_targets(
+    world: World, rollout: Rollout, target: str, sigma_m: float = 0.0, catch_weight: float = 0.0
+) -> Tensor:
     """(N, T) the catch predictor's per-step targets of real episodes: caught-by-t, or the soft
     trace with length scale sigma_m (0 = the world's soft_catch_sigma_m) blended with
     caught-by-t at weight catch_weight."""
@@ -212,7 +214,7 @@ def views_of(world_model, rollout: Rollout, n_observed: int, device) -> Tensor:
         return rollout.frames
     out = []
     for i in range(0, len(rollout.frames), EVAL_BATCH):
-        f = rollout.frames[i:i + EVAL_BATCH].to(device)  # (b, T, 1, H, W)
-        preds = world_model.rollout(f, rollout.motors[i:i + EVAL_BATCH].to(device), n_observed)  # (b, T-1, 1, H, W)
+        f = rollout.frames[i : i + EVAL_BATCH].to(device)  # (b, T, 1, H, W)
+        preds = world_model.rollout(f, rollout.motors[i : i + EVAL_BATCH].to(device), n_observed)  # (b, T-1, 1, H, W)
         out.append(torch.cat([f[:, :1], preds], dim=1).cpu())
     return torch.cat(out)

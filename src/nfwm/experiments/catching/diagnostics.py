@@ -19,8 +19,9 @@ def blind_mse(world_model, rollout: Rollout, n_observed: int, device) -> float:
 
 
 @torch.no_grad()
-def ball_probe(predictor: CatchPredictor, world: World, world_model, episodes: Rollout, n_observed: int,
-               device) -> dict:
+def ball_probe(
+    predictor: CatchPredictor, world: World, world_model, episodes: Rollout, n_observed: int, device
+) -> dict:
     """What the frozen predictor says of the same arm motion with and without the ball.
 
     The episodes' commands are replayed with the ball removed; the world model (or nothing,
@@ -32,8 +33,12 @@ def ball_probe(predictor: CatchPredictor, world: World, world_model, episodes: R
     out = {}
     for key, rollout in (("with_ball", episodes), ("without_ball", removed)):
         views = views_of(world_model, rollout, n_observed, device)
-        prob = torch.cat([torch.sigmoid(predictor(views[i:i + EVAL_BATCH].to(device))).cpu()
-                          for i in range(0, len(views), EVAL_BATCH)])  # (N, T)
+        prob = torch.cat(
+            [
+                torch.sigmoid(predictor(views[i : i + EVAL_BATCH].to(device))).cpu()
+                for i in range(0, len(views), EVAL_BATCH)
+            ]
+        )  # (N, T)
         out[f"final_prob_{key}"] = float(prob[:, -1].mean())
         out[f"value_{key}"] = float(prob.mean())
     out["final_prob_ratio"] = out["final_prob_without_ball"] / max(out["final_prob_with_ball"], 1e-12)
@@ -43,34 +48,56 @@ def ball_probe(predictor: CatchPredictor, world: World, world_model, episodes: R
 def action_diversity(motors: Tensor, n_observed: int) -> float:
     """Std across episodes of the commands (N, T, 4), over the steps a controller drives, averaged over steps
     and commands: near 0 when one stereotyped motion serves every ball."""
-    return float(motors[:, n_observed - 1:-1].std(dim=0).mean())
+    return float(motors[:, n_observed - 1 : -1].std(dim=0).mean())
 
 
-def policy_diagnostics(world: World, world_model, predictor, deployed: Rollout, babbling: Rollout, n_observed: int,
-                       device, babbling_blind_mse: float | None = None) -> dict:
+def policy_diagnostics(
+    world: World,
+    world_model,
+    predictor,
+    deployed: Rollout,
+    babbling: Rollout,
+    n_observed: int,
+    device,
+    babbling_blind_mse: float | None = None,
+) -> dict:
     """The standing diagnostics of a catching run, on its deployed episodes (docs/catching.md);
     `babbling_blind_mse` is the world model's blind MSE on `babbling` where it is already known."""
-    out = {"action_diversity": {"policy": action_diversity(deployed.motors, n_observed),
-                                "babbling": action_diversity(babbling.motors, n_observed)},
-           "ball_probe": None, "world_model_error": None}
+    out = {
+        "action_diversity": {
+            "policy": action_diversity(deployed.motors, n_observed),
+            "babbling": action_diversity(babbling.motors, n_observed),
+        },
+        "ball_probe": None,
+        "world_model_error": None,
+    }
     if predictor is not None:
         out["ball_probe"] = ball_probe(predictor, world, world_model, deployed, n_observed, device)
     if world_model is not None:
         if babbling_blind_mse is None:
             babbling_blind_mse = blind_mse(world_model, babbling, n_observed, device)
-        out["world_model_error"] = {"policy_episodes_blind_mse": blind_mse(world_model, deployed, n_observed, device),
-                                    "babbling_blind_mse": babbling_blind_mse}
-        out["world_model_error"]["ratio"] = (out["world_model_error"]["policy_episodes_blind_mse"]
-                                             / out["world_model_error"]["babbling_blind_mse"])
+        out["world_model_error"] = {
+            "policy_episodes_blind_mse": blind_mse(world_model, deployed, n_observed, device),
+            "babbling_blind_mse": babbling_blind_mse,
+        }
+        out["world_model_error"]["ratio"] = (
+            out["world_model_error"]["policy_episodes_blind_mse"] / out["world_model_error"]["babbling_blind_mse"]
+        )
     return out
 
 
 def imagined_vs_real(curve: dict) -> dict:
     """What the frozen simulator and scorer expected of the policy beside its real catch rate, per evaluation."""
-    return {"step": curve["eval_step"], "imagined_catch_prob": curve["imagined_catch_prob"],
-            "real_catch_rate": curve["real_catch_rate"],
-            "final_gap": (curve["imagined_catch_prob"][-1] - curve["real_catch_rate"][-1]
-                          if curve["imagined_catch_prob"][-1] is not None else None)}
+    return {
+        "step": curve["eval_step"],
+        "imagined_catch_prob": curve["imagined_catch_prob"],
+        "real_catch_rate": curve["real_catch_rate"],
+        "final_gap": (
+            curve["imagined_catch_prob"][-1] - curve["real_catch_rate"][-1]
+            if curve["imagined_catch_prob"][-1] is not None
+            else None
+        ),
+    }
 
 
 @torch.no_grad()
@@ -80,12 +107,16 @@ def _predict_with_states(world_model, test: Rollout, n_obs: int, device):
     preds, states = [], []
     field = getattr(world_model, "name", "") == "neural_field"
     for i in range(0, len(test.frames), EVAL_BATCH):
-        out = world_model.rollout(test.frames[i:i + EVAL_BATCH].to(device), test.motors[i:i + EVAL_BATCH].to(device),
-                                  n_obs, return_states=field)
+        out = world_model.rollout(
+            test.frames[i : i + EVAL_BATCH].to(device),
+            test.motors[i : i + EVAL_BATCH].to(device),
+            n_obs,
+            return_states=field,
+        )
         p, st = out if field else (out, None)
         preds.append(p.cpu())
         if field:
-            states.append(st[:, :, :world_model.motor_dim].cpu())
+            states.append(st[:, :, : world_model.motor_dim].cpu())
     return torch.cat(preds), (torch.cat(states) if field else None)
 
 

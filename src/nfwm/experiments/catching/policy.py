@@ -29,15 +29,25 @@ def policy_kwargs(ps: PolicySettings) -> dict:
     return kwargs
 
 
-def policy_config(cfg: RunConfig, ps: PolicySettings, scorer: str, episode_steps: int,
-                  upstream: RunConfig) -> RunConfig:
+def policy_config(
+    cfg: RunConfig, ps: PolicySettings, scorer: str, episode_steps: int, upstream: RunConfig
+) -> RunConfig:
     """Stage 3's config: the policy's own model, starts, steps, batch, lr and clip, built on `upstream`
     (the catch predictor's stage, or the world model's where nothing else scores)."""
-    return stage_config(cfg, "policy", policy_kwargs(ps), steps=ps.steps, batch_size=ps.batch_size, lr=ps.lr,
-                        grad_clip=ps.grad_clip, n_train=ps.n_starts, seq_len=cfg.data.n_observed + 1,
-                        eval_every=ps.eval_every,
-                        extra={"policy": dataclasses.asdict(ps), "scorer": scorer, "episode_steps": episode_steps},
-                        upstream=config_hash(upstream))
+    return stage_config(
+        cfg,
+        "policy",
+        policy_kwargs(ps),
+        steps=ps.steps,
+        batch_size=ps.batch_size,
+        lr=ps.lr,
+        grad_clip=ps.grad_clip,
+        n_train=ps.n_starts,
+        seq_len=cfg.data.n_observed + 1,
+        eval_every=ps.eval_every,
+        extra={"policy": dataclasses.asdict(ps), "scorer": scorer, "episode_steps": episode_steps},
+        upstream=config_hash(upstream),
+    )
 
 
 @torch.no_grad()
@@ -46,8 +56,9 @@ def imagined_catch_prob(trainer: PolicyTrainer, starts: EpisodeStarts, n_observe
     predicted P(caught by the last step), or the soft catch score for the "soft_catch" scorer."""
     total = 0.0
     for i in range(0, len(starts.frames), EVAL_BATCH):
-        out = trainer.rollout(starts.frames[i:i + EVAL_BATCH].to(device), starts.states[i:i + EVAL_BATCH].to(device),
-                              n_observed)
+        out = trainer.rollout(
+            starts.frames[i : i + EVAL_BATCH].to(device), starts.states[i : i + EVAL_BATCH].to(device), n_observed
+        )
         if trainer.scorer == "soft_catch":
             final = trainer.soft_catch_fn(out["states"])  # (b,)
         else:
@@ -56,8 +67,9 @@ def imagined_catch_prob(trainer: PolicyTrainer, starts: EpisodeStarts, n_observe
     return total / len(starts.frames)
 
 
-def policy_stage(cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, scorer, starts, run_dir: Path,
-                  device, progress):
+def policy_stage(
+    cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, scorer, starts, run_dir: Path, device, progress
+):
     """Stage 3: `policy.restarts` policies from different initialisations, each in its own stage
     directory (policy/, policy_restart1/, ...), and the one whose imagined catch probability on
     held-out training-distribution starts is highest, judged by the frozen simulator and scorer
@@ -71,25 +83,42 @@ def policy_stage(cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, s
         # their gap over training is the policy exploiting its simulator (never used to stop).
         m.eval()
         controller = PolicyController(m.policy, hold.to(device), n_obs)
-        return {"real_catch_rate": catch_rate(deploy(world, controller, starts)),
-                "imagined_catch_prob": imagined_catch_prob(m, start_views, n_obs, device)}
+        return {
+            "real_catch_rate": catch_rate(deploy(world, controller, starts)),
+            "imagined_catch_prob": imagined_catch_prob(m, start_views, n_obs, device),
+        }
 
     best, summaries = None, []
     for r in range(ps.restarts):
         tags = ("policy", "init") if r == 0 else ("policy", "init", f"restart{r}")
         torch.manual_seed(derive_seed(cfg.seed, *tags))
         policy = Policy(world.frame_shape, **policy_kwargs(ps)).to(device)
-        trainer = PolicyTrainer(policy, simulator, hold, T, catch_predictor=predictor, scorer=scorer,
-                                soft_catch_fn=world.soft_catch_score, segment_steps=ps.segment_steps,
-                                action_reg=ps.action_reg, objective=ps.objective,
-                                smoothness_reg=ps.smoothness_reg,
-                                soft_catch_log_fn=world.soft_catch_log_score).to(device)
+        trainer = PolicyTrainer(
+            policy,
+            simulator,
+            hold,
+            T,
+            catch_predictor=predictor,
+            scorer=scorer,
+            soft_catch_fn=world.soft_catch_score,
+            segment_steps=ps.segment_steps,
+            action_reg=ps.action_reg,
+            objective=ps.objective,
+            smoothness_reg=ps.smoothness_reg,
+            soft_catch_log_fn=world.soft_catch_log_score,
+        ).to(device)
         rcfg = po_cfg if r == 0 else dataclasses.replace(po_cfg, extra={**po_cfg.extra, "restart": r})
         stage_dir = run_dir / ("policy" if r == 0 else f"policy_restart{r}")
         initial = real_rate(trainer)  # the untrained policy (fit's curve starts after step 1)
-        log = run_stage(trainer, rcfg, stage_dir,
-                        lambda: episode_starts(world, ps.n_starts, derive_seed(cfg.seed, "policy_starts"), n_obs),
-                        device, real_rate, progress)
+        log = run_stage(
+            trainer,
+            rcfg,
+            stage_dir,
+            lambda: episode_starts(world, ps.n_starts, derive_seed(cfg.seed, "policy_starts"), n_obs),
+            device,
+            real_rate,
+            progress,
+        )
         trainer.eval()
         value = imagined_catch_prob(trainer, select, n_obs, device)
         summaries.append({"dir": stage_dir.name, "selection_value": value, "initial": initial, "train": log})
@@ -115,10 +144,16 @@ def policy_summary(trainer: PolicyTrainer, policy_dir: Path, restarts: list, sco
     """The policy's entry of metrics.json: the chosen restart's training and curve, and every restart's summary."""
     log = restarts[trainer.restart]["train"]
     curve = policy_curve(policy_dir, restarts[trainer.restart]["initial"])
-    return {"n_params": count_parameters(trainer.policy), "scorer": scorer, "final_loss": final_loss(log),
-            "final_catch_value": curve["catch_value"][-1] if curve["catch_value"] else None,
-            "curve": curve, "train": log, "chosen_restart": trainer.restart,
-            "restarts": [{k: v for k, v in r.items() if k != "train"} for r in restarts]}
+    return {
+        "n_params": count_parameters(trainer.policy),
+        "scorer": scorer,
+        "final_loss": final_loss(log),
+        "final_catch_value": curve["catch_value"][-1] if curve["catch_value"] else None,
+        "curve": curve,
+        "train": log,
+        "chosen_restart": trainer.restart,
+        "restarts": [{k: v for k, v in r.items() if k != "train"} for r in restarts],
+    }
 
 
 def policy_curve(policy_dir: Path, initial: dict) -> dict:
@@ -126,6 +161,10 @@ def policy_curve(policy_dir: Path, initial: dict) -> dict:
     real catch rate and the imagined probability of a catch from the same starts."""
     rows = read_jsonl(policy_dir / "metrics.jsonl")
     evals = [(0, initial)] + [(r["step"], r["eval"]) for r in rows if "eval" in r]
-    return {"step": [r["step"] for r in rows], "catch_value": [r.get("catch_value") for r in rows],
-            "eval_step": [e[0] for e in evals], "real_catch_rate": [e[1]["real_catch_rate"] for e in evals],
-            "imagined_catch_prob": [e[1].get("imagined_catch_prob") for e in evals]}
+    return {
+        "step": [r["step"] for r in rows],
+        "catch_value": [r.get("catch_value") for r in rows],
+        "eval_step": [e[0] for e in evals],
+        "real_catch_rate": [e[1]["real_catch_rate"] for e in evals],
+        "imagined_catch_prob": [e[1].get("imagined_catch_prob") for e in evals],
+    }

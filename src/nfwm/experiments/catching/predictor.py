@@ -30,13 +30,25 @@ from .settings import CATCH_TEST_SEED, CatchPredictorSettings
 from .stages import final_loss, read_json, run_stage, stage_config, timed
 
 
-def catch_predictor_config(cfg: RunConfig, cs: CatchPredictorSettings, upstream: RunConfig,
-                           episode_steps: int) -> RunConfig:
+def catch_predictor_config(
+    cfg: RunConfig, cs: CatchPredictorSettings, upstream: RunConfig, episode_steps: int
+) -> RunConfig:
     """Stage 2's config: the predictor's own model, data, steps, batch, lr and clip, built on `upstream` (stage 1)."""
     kwargs = dict(channels=list(cs.channels), feature_dim=cs.feature_dim, hidden_dim=cs.hidden_dim)
-    return stage_config(cfg, "catch_predictor", kwargs, steps=cs.steps, batch_size=cs.batch_size, lr=cs.lr,
-                        grad_clip=cs.grad_clip, n_train=cs.n_episodes, seq_len=episode_steps, eval_every=0,
-                        extra={"catch_predictor": dataclasses.asdict(cs)}, upstream=config_hash(upstream))
+    return stage_config(
+        cfg,
+        "catch_predictor",
+        kwargs,
+        steps=cs.steps,
+        batch_size=cs.batch_size,
+        lr=cs.lr,
+        grad_clip=cs.grad_clip,
+        n_train=cs.n_episodes,
+        seq_len=episode_steps,
+        eval_every=0,
+        extra={"catch_predictor": dataclasses.asdict(cs)},
+        upstream=config_hash(upstream),
+    )
 
 
 def auc(scores: Tensor, positive: Tensor) -> float:
@@ -56,7 +68,9 @@ def catch_accuracy(predictor: CatchPredictor, views: Tensor, caught: Tensor, tar
     accuracy, the last step's AUC (threshold-free, the measure that also fits a predictor of
     soft targets), and the BCE against the `targets` it was trained on."""
     predictor.eval()
-    logits = torch.cat([predictor(views[i:i + EVAL_BATCH].to(device)).cpu() for i in range(0, len(views), EVAL_BATCH)])
+    logits = torch.cat(
+        [predictor(views[i : i + EVAL_BATCH].to(device)).cpu() for i in range(0, len(views), EVAL_BATCH)]
+    )
     predictor.train()
     right = (logits > 0) == (caught > 0.5)  # (N, T)
     final_true, final_pred = caught[:, -1] > 0.5, logits[:, -1] > 0
@@ -65,10 +79,13 @@ def catch_accuracy(predictor: CatchPredictor, views: Tensor, caught: Tensor, tar
         of_cls = final_true == cls
         return float((final_pred[of_cls] == cls).float().mean()) if of_cls.any() else float("nan")
 
-    return {"accuracy": float(right.float().mean()), "final_accuracy": float(right[:, -1].float().mean()),
-            "final_balanced_accuracy": 0.5 * (recall(True) + recall(False)),
-            "final_auc": auc(logits[:, -1], final_true),
-            "bce": float(torch.nn.functional.binary_cross_entropy_with_logits(logits, targets.float()))}
+    return {
+        "accuracy": float(right.float().mean()),
+        "final_accuracy": float(right[:, -1].float().mean()),
+        "final_balanced_accuracy": 0.5 * (recall(True) + recall(False)),
+        "final_auc": auc(logits[:, -1], final_true),
+        "bce": float(torch.nn.functional.binary_cross_entropy_with_logits(logits, targets.float())),
+    }
 
 
 def catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, device, progress):
@@ -81,8 +98,9 @@ def catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, dev
     those that pass the probe (else among all). Only the held-out exploratory episodes decide: data
     recorded before any policy learns."""
     n_obs, physics = cfg.data.n_observed, world_model is None
-    (test, test_views), t_test = timed(lambda: _labelled(world, cs.n_test_episodes, CATCH_TEST_SEED, n_obs, cs,
-                                                          world_model, device))
+    (test, test_views), t_test = timed(
+        lambda: _labelled(world, cs.n_test_episodes, CATCH_TEST_SEED, n_obs, cs, world_model, device)
+    )
     test_caught = test.caught.float()
     test_targets = catch_targets(world, test, cs.target, cs.target_sigma_m, cs.target_catch_weight)
     built: dict = {}
@@ -92,14 +110,23 @@ def catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, dev
             rollout = predictor_episodes(world, cs.n_episodes, derive_seed(cfg.seed, "catch_episodes"), n_obs, cs)
             views = views_of(world_model, rollout, n_obs, device)
             # Kept beside the checkpoint: a resumed run reports it without rebuilding the data.
-            atomic_write_json(cp_dir / "data.json", {
-                "n_episodes": len(rollout.frames), "n_exploratory": cs.n_episodes,
-                "counterfactual_balls": cs.counterfactual_balls, "ball_removed_fraction": cs.ball_removed_fraction,
-                "catch_fraction": catch_rate(rollout), "caught_fraction_of_steps": float(rollout.caught.float().mean()),
-                "target": cs.target, "target_sigma_m": cs.target_sigma_m or world.params.soft_catch_sigma_m,
-                "target_catch_weight": cs.target_catch_weight})
-            built["data"] = LabelledViews(frames=views, labels=catch_targets(
-                world, rollout, cs.target, cs.target_sigma_m, cs.target_catch_weight))
+            atomic_write_json(
+                cp_dir / "data.json",
+                {
+                    "n_episodes": len(rollout.frames),
+                    "n_exploratory": cs.n_episodes,
+                    "counterfactual_balls": cs.counterfactual_balls,
+                    "ball_removed_fraction": cs.ball_removed_fraction,
+                    "catch_fraction": catch_rate(rollout),
+                    "caught_fraction_of_steps": float(rollout.caught.float().mean()),
+                    "target": cs.target,
+                    "target_sigma_m": cs.target_sigma_m or world.params.soft_catch_sigma_m,
+                    "target_catch_weight": cs.target_catch_weight,
+                },
+            )
+            built["data"] = LabelledViews(
+                frames=views, labels=catch_targets(world, rollout, cs.target, cs.target_sigma_m, cs.target_catch_weight)
+            )
         return built["data"]
 
     def held_out(m) -> dict:
@@ -120,17 +147,32 @@ def catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, dev
         judged = math.isfinite(test_metrics["final_auc"])
         auc_value = test_metrics["final_auc"] if judged else -math.inf
         looks = probe["final_prob_ratio"] <= cs.max_probe_ratio
-        attempts.append({"dir": adir.name, "final_auc": test_metrics["final_auc"], "bce": test_metrics["bce"],
-                         "probe_ratio": probe["final_prob_ratio"]})
+        attempts.append(
+            {
+                "dir": adir.name,
+                "final_auc": test_metrics["final_auc"],
+                "bce": test_metrics["bce"],
+                "probe_ratio": probe["final_prob_ratio"],
+            }
+        )
         if best is None or (looks, auc_value) > best[0]:
             best = ((looks, auc_value), attempt, predictor, log, test_metrics, probe)
         if looks and (not judged or auc_value >= cs.min_auc):
             break
     _, chosen, predictor, log, test_metrics, probe = best
-    out = {"n_params": count_parameters(predictor), "final_loss": final_loss(log), "test": test_metrics,
-           "target": cs.target, "attempts": attempts, "chosen_attempt": chosen, "test_ball_probe": probe,
-           "test_catch_fraction": catch_rate(test), "train_data": read_json(cp_dir / "data.json"),
-           "reads": "real frames" if physics else "world-model reconstructions", "train": log}
+    out = {
+        "n_params": count_parameters(predictor),
+        "final_loss": final_loss(log),
+        "test": test_metrics,
+        "target": cs.target,
+        "attempts": attempts,
+        "chosen_attempt": chosen,
+        "test_ball_probe": probe,
+        "test_catch_fraction": catch_rate(test),
+        "train_data": read_json(cp_dir / "data.json"),
+        "reads": "real frames" if physics else "world-model reconstructions",
+        "train": log,
+    }
     return predictor, out, t_test, time.perf_counter() - t0
 
 

@@ -154,17 +154,23 @@ def settings(cfg: RunConfig) -> CatchingSettings:
     s = parse_dataclass(CatchingSettings, cfg.extra, "extra")
     cp, po = s.catch_predictor, s.policy
     checks = [
-        ("extra.eval_episodes", s.eval_episodes, 1), ("extra.figure_episodes", s.figure_episodes, 0),
+        ("extra.eval_episodes", s.eval_episodes, 1),
+        ("extra.figure_episodes", s.figure_episodes, 0),
         ("extra.analysis_sequences", s.analysis_sequences, 0),
         ("extra.catch_predictor.n_episodes", cp.n_episodes, 1),
         ("extra.catch_predictor.n_test_episodes", cp.n_test_episodes, 1),
-        ("extra.catch_predictor.steps", cp.steps, 1), ("extra.catch_predictor.batch_size", cp.batch_size, 1),
+        ("extra.catch_predictor.steps", cp.steps, 1),
+        ("extra.catch_predictor.batch_size", cp.batch_size, 1),
         ("extra.catch_predictor.feature_dim", cp.feature_dim, 1),
         ("extra.catch_predictor.hidden_dim", cp.hidden_dim, 1),
-        ("extra.policy.n_starts", po.n_starts, 1), ("extra.policy.steps", po.steps, 1),
-        ("extra.policy.batch_size", po.batch_size, 1), ("extra.policy.eval_every", po.eval_every, 0),
-        ("extra.policy.segment_steps", po.segment_steps, 0), ("extra.policy.feature_dim", po.feature_dim, 1),
-        ("extra.policy.hidden_dim", po.hidden_dim, 1), ("extra.policy.restarts", po.restarts, 1),
+        ("extra.policy.n_starts", po.n_starts, 1),
+        ("extra.policy.steps", po.steps, 1),
+        ("extra.policy.batch_size", po.batch_size, 1),
+        ("extra.policy.eval_every", po.eval_every, 0),
+        ("extra.policy.segment_steps", po.segment_steps, 0),
+        ("extra.policy.feature_dim", po.feature_dim, 1),
+        ("extra.policy.hidden_dim", po.hidden_dim, 1),
+        ("extra.policy.restarts", po.restarts, 1),
         ("extra.policy.selection_starts", po.selection_starts, 1),
     ]
     for key, value, minimum in checks:
@@ -177,28 +183,34 @@ def settings(cfg: RunConfig) -> CatchingSettings:
     if min(mix) < 0 or sum(mix) <= 0:
         raise NfwmError(f"extra.catch_predictor.mix_* = {mix} are invalid: must be >= 0 with a positive sum")
     if cp.counterfactual_balls < 0:
-        raise NfwmError(f"extra.catch_predictor.counterfactual_balls={cp.counterfactual_balls} is out of range: "
-                        "must be >= 0")
+        raise NfwmError(
+            f"extra.catch_predictor.counterfactual_balls={cp.counterfactual_balls} is out of range: must be >= 0"
+        )
     if not 0 <= cp.ball_removed_fraction <= 4:
-        raise NfwmError(f"extra.catch_predictor.ball_removed_fraction={cp.ball_removed_fraction} is out of range: "
-                        "must be in [0, 4]")
+        raise NfwmError(
+            f"extra.catch_predictor.ball_removed_fraction={cp.ball_removed_fraction} is out of range: must be in [0, 4]"
+        )
     if cp.retries < 0 or not 0 <= cp.min_auc <= 1 or cp.max_probe_ratio < 0:
-        raise NfwmError(f"extra.catch_predictor.retries={cp.retries} must be >= 0, min_auc={cp.min_auc} in [0, 1] "
-                       f"and max_probe_ratio={cp.max_probe_ratio} >= 0")
+        raise NfwmError(
+            f"extra.catch_predictor.retries={cp.retries} must be >= 0, min_auc={cp.min_auc} in [0, 1] "
+            f"and max_probe_ratio={cp.max_probe_ratio} >= 0"
+        )
     if not 0 <= cp.target_catch_weight <= 1:
-        raise NfwmError(f"extra.catch_predictor.target_catch_weight={cp.target_catch_weight} is out of range: "
-                        "must be in [0, 1]")
+        raise NfwmError(
+            f"extra.catch_predictor.target_catch_weight={cp.target_catch_weight} is out of range: must be in [0, 1]"
+        )
     if cp.target_sigma_m < 0:
-        raise NfwmError(f"extra.catch_predictor.target_sigma_m={cp.target_sigma_m} is out of range: must be >= 0 "
-                        "(0 = the world's soft_catch_sigma_m)")
+        raise NfwmError(
+            f"extra.catch_predictor.target_sigma_m={cp.target_sigma_m} is out of range: must be >= 0 "
+            "(0 = the world's soft_catch_sigma_m)"
+        )
     for key, value in (("catch_predictor.grad_clip", cp.grad_clip), ("policy.grad_clip", po.grad_clip)):
         if value < 0:
             raise NfwmError(f"extra.{key}={value} is out of range: must be >= 0 (0 = off)")
     if not 0 <= po.negative_slope < 1:
         raise NfwmError(f"extra.policy.negative_slope={po.negative_slope} is out of range: must be in [0, 1)")
     if po.action_reg < 0 or po.smoothness_reg < 0:
-        raise NfwmError(f"extra.policy.action_reg={po.action_reg} and smoothness_reg={po.smoothness_reg} "
-                        "must be >= 0")
+        raise NfwmError(f"extra.policy.action_reg={po.action_reg} and smoothness_reg={po.smoothness_reg} must be >= 0")
     if min(cp.scripted_noise_max, cp.scripted_delay_max_s, cp.offset_max_m) < 0:
         raise NfwmError("extra.catch_predictor.scripted_noise_max, scripted_delay_max_s and offset_max_m must be >= 0")
     if cp.batch_size > cp.n_episodes:

@@ -20,21 +20,46 @@ from .diagnostics import blind_mse
 from .settings import PHYSICS_MODELS
 
 
-def stage_config(cfg: RunConfig, name: str, kwargs: dict, *, steps: int, batch_size: int, lr: float,
-                 grad_clip: float, n_train: int, seq_len: int, eval_every: int, extra: dict,
-                 upstream: str) -> RunConfig:
+def stage_config(
+    cfg: RunConfig,
+    name: str,
+    kwargs: dict,
+    *,
+    steps: int,
+    batch_size: int,
+    lr: float,
+    grad_clip: float,
+    n_train: int,
+    seq_len: int,
+    eval_every: int,
+    extra: dict,
+    upstream: str,
+) -> RunConfig:
     """The RunConfig `fit` trains one stage with: the run's schedule and cadence, the stage's own
     model, data sizes, steps, batch, lr and gradient clip (a world model's tight clip is its own
     recipe, never inherited), no horizon curriculum, and the hash of the stage it builds on (so a
     checkpoint trained on another upstream model is refused)."""
     t = cfg.train
-    train = dataclasses.replace(t, steps=steps, batch_size=batch_size, lr=lr, grad_clip=grad_clip,
-                                warmup_steps=min(t.warmup_steps, steps),
-                                horizon_ramp_steps=0, horizon_start=1, eval_every=eval_every,
-                                checkpoint_every=min(t.checkpoint_every, steps))
+    train = dataclasses.replace(
+        t,
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
+        grad_clip=grad_clip,
+        warmup_steps=min(t.warmup_steps, steps),
+        horizon_ramp_steps=0,
+        horizon_start=1,
+        eval_every=eval_every,
+        checkpoint_every=min(t.checkpoint_every, steps),
+    )
     data = dataclasses.replace(cfg.data, n_train=n_train, seq_len=seq_len)
-    out = dataclasses.replace(cfg, model=ModelConfig(name=name, kwargs=kwargs), train=train, data=data,
-                              extra={**extra, "upstream_config_hash": upstream})
+    out = dataclasses.replace(
+        cfg,
+        model=ModelConfig(name=name, kwargs=kwargs),
+        train=train,
+        data=data,
+        extra={**extra, "upstream_config_hash": upstream},
+    )
     return validate(out)
 
 
@@ -51,8 +76,15 @@ def completed(model: torch.nn.Module, scfg: RunConfig, stage_dir: Path, device) 
     payload = checkpoint.read(path)
     if not payload["complete"]:
         return None
-    checkpoint.check_compatible(payload, path, model_name=scfg.model.name, hparams=dict(model.hparams),
-                                stages=list(model.stages()), config=to_dict(scfg), config_hash=config_hash(scfg))
+    checkpoint.check_compatible(
+        payload,
+        path,
+        model_name=scfg.model.name,
+        hparams=dict(model.hparams),
+        stages=list(model.stages()),
+        config=to_dict(scfg),
+        config_hash=config_hash(scfg),
+    )
     model.load_state_dict(payload["model_state"])
     model.to(device)
     return {**payload["summary"], "resumed": True, "skipped": True}
@@ -73,28 +105,39 @@ def world_model_stage(cfg: RunConfig, world, run_dir: Path, device, wall: dict, 
     n_obs = cfg.data.n_observed
     wm_cfg = world_model_config(cfg)
     (_, test), wall["data_world_model"] = timed(
-        lambda: datasets.dataset("arm", cfg.data.n_test, cfg.data.seq_len, datasets.TEST_SEED, cfg.data.world))
+        lambda: datasets.dataset("arm", cfg.data.n_test, cfg.data.seq_len, datasets.TEST_SEED, cfg.data.world)
+    )
     if cfg.model.name in PHYSICS_MODELS:
         return wm_cfg, test, None, None
     torch.manual_seed(cfg.seed)  # the world model's initialisation
-    world_model = build_model(cfg.model.name, frame_shape=world.frame_shape, motor_dim=world.action_dim,
-                              **cfg.model.kwargs).to(device)
+    world_model = build_model(
+        cfg.model.name, frame_shape=world.frame_shape, motor_dim=world.action_dim, **cfg.model.kwargs
+    ).to(device)
     probe = test[: min(64, cfg.data.n_test)]
 
     def wm_eval(m) -> dict:
         return {"test_blind_mse": blind_mse(m, probe, n_obs, device)}
 
-    wm_log, wall["world_model"] = timed(lambda: run_stage(
-        world_model, wm_cfg, run_dir / "world_model",
-        lambda: datasets.dataset("arm", cfg.data.n_train, cfg.data.seq_len, cfg.seed, cfg.data.world)[1],
-        device, wm_eval, progress))
+    wm_log, wall["world_model"] = timed(
+        lambda: run_stage(
+            world_model,
+            wm_cfg,
+            run_dir / "world_model",
+            lambda: datasets.dataset("arm", cfg.data.n_train, cfg.data.seq_len, cfg.seed, cfg.data.world)[1],
+            device,
+            wm_eval,
+            progress,
+        )
+    )
     world_model.eval().requires_grad_(False)
     wm_out = {
         "n_params": count_parameters(world_model),
         "final_loss": final_loss(wm_log),
         "test_blind_mse": blind_mse(world_model, test, n_obs, device),
         "references": metrics.trivial_references(test.frames, n_obs),
-        "n_test": len(test.frames), "seq_len": cfg.data.seq_len, "train": wm_log,
+        "n_test": len(test.frames),
+        "seq_len": cfg.data.seq_len,
+        "train": wm_log,
     }
     wm_out["beats_references"] = bool(wm_out["test_blind_mse"] < min(wm_out["references"].values()))
     return wm_cfg, test, world_model, wm_out
