@@ -14,7 +14,8 @@ stage name, with linear warmup then a constant or cosine learning rate, gradient
 clipping, and a blind-horizon curriculum that truncates each batch to
 n_observed + horizon frames.
 
-A run directory holds `checkpoint.pt` (see `nfwm.checkpoint`), `metrics.jsonl`
+A run directory holds `checkpoint.pt` (see `nfwm.checkpoint`; what `fit` writes into it
+and restores from it: `nfwm.resume`), `metrics.jsonl`
 (one line every log_every steps) and `config.toml`. Calling `fit` again on the
 same directory resumes from the checkpoint and, on the CPU, ends with weights
 bit-identical to an uninterrupted run; a finished run returns at once.
@@ -34,7 +35,6 @@ import random
 import signal
 import threading
 import time
-import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -43,10 +43,10 @@ import torch
 from tqdm import tqdm
 
 from . import checkpoint
-from . import precision as _precision
 from .config import RunConfig, TrainConfig, config_hash, from_dict, save_config, to_dict
-from .io import NfwmError, append_jsonl, atomic_write_jsonl, file_lock, read_jsonl
+from .io import NfwmError, append_jsonl, file_lock
 from .precision import autocast, cpu_has_amx, resolve_device, resolve_precision  # noqa: F401 (the training API)
+from .resume import CheckpointWriter, plain_hparams, run_precision, set_rng_state, truncate_metrics
 
 METRICS = "metrics.jsonl"
 CONFIG = "config.toml"
@@ -76,22 +76,6 @@ class TrainingInterrupted(Exception):
 
 # ---------------------------------------------------------------------------
 # Small pure pieces: seeds, schedules, the minibatch order.
-
-
-def _run_precision(name: str, device: torch.device, resumed: dict | None, checkpoint_path: Path) -> str:
-    """The precision a run trains in: train.precision resolved when it begins (`resumed` None); on
-    resume the one its checkpoint records in `resumed` (float32 for checkpoints from before the
-    setting), so a run goes on in the arithmetic it began with, on any machine."""
-    if resumed is None:
-        return resolve_precision(name, device)
-    precision = resumed.get("precision", "float32")
-    if precision == "bfloat16" and device.type == "cpu" and not _precision.cpu_has_amx():
-        warnings.warn(
-            f"{checkpoint_path} began in bfloat16, which this CPU has no AMX for: it goes on in bfloat16, "
-            f'emulated and several times slower (docs/training.md, "Precision")',
-            stacklevel=4,
-        )
-    return precision
 
 
 def derive_seed(seed: int, *tags: str) -> int:
@@ -145,31 +129,8 @@ class BatchSampler:
 
 
 # ---------------------------------------------------------------------------
-# Global RNG states (dropout, VAE sampling) travel with the checkpoint.
-
-
-def _rng_state() -> dict:
-    np_state = np.random.get_state(legacy=False)
-    return {
-        "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else None,
-        "numpy": {
-            "key": np_state["state"]["key"].tolist(),
-            "pos": int(np_state["state"]["pos"]),
-            "has_gauss": int(np_state["has_gauss"]),
-            "gauss": float(np_state["gauss"]),
-        },
-        "python": random.getstate(),
-    }
-
-
-def _set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    if state["cuda"] is not None and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    n = state["numpy"]
-    np.random.set_state(("MT19937", np.array(n["key"], dtype=np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
-    random.setstate(state["python"])
+# A fresh run seeds the global RNGs (dropout, VAE sampling); a resumed one restores their states
+# from the checkpoint (nfwm.resume).
 
 
 def _seed_everything(seed: int) -> None:
@@ -262,20 +223,6 @@ def _as_float_logs(logs: dict, where: str) -> dict:
         raise NfwmError(f"{where}: the logs of stage_loss must map names to numbers, got {logs!r}") from None
 
 
-def _truncate_metrics(path: Path, stage_index: int, step: int) -> None:
-    """Keep the lines up to the checkpoint: the steps after it are trained (and logged) again."""
-    if not path.exists():
-        return
-    keep = [
-        r
-        for r in read_jsonl(path)
-        if isinstance(r.get("stage_index"), int)
-        and isinstance(r.get("step"), int)
-        and (r["stage_index"], r["step"]) <= (stage_index, step)
-    ]
-    atomic_write_jsonl(path, keep)
-
-
 def _evaluate(eval_fn: EvalFn, model: torch.nn.Module, device: torch.device) -> dict:
     """Run eval_fn without touching the training RNG streams or the model's train mode."""
     devices = [device.index or 0] if device.type == "cuda" else []
@@ -303,73 +250,6 @@ def _take_locks(stack: contextlib.ExitStack, run_dirs) -> None:
             raise NfwmError(f"another process is training in {d}: wait for it, or use another run directory")
 
 
-def _checkpoint_payload(
-    identity: dict,
-    frame_shape,
-    motor_dim: int,
-    cfg_dict: dict,
-    cfg_hash: str,
-    *,
-    stage_index: int,
-    stage: str,
-    step: int,
-    complete: bool,
-    model_state: dict,
-    optimizer_state: dict,
-    sampler_state: dict,
-    log_accum: dict,
-    wall_s: float,
-    stage_wall_s: float,
-    summary: dict,
-) -> dict:
-    """A run's checkpoint.pt payload (the format nfwm.checkpoint documents), as fit resumes from it."""
-    return {
-        "model_name": identity["model_name"],
-        "model_hparams": identity["hparams"],
-        "stages": identity["stages"],
-        "frame_shape": list(frame_shape),
-        "motor_dim": motor_dim,
-        "config": cfg_dict,
-        "config_hash": cfg_hash,
-        "stage_index": stage_index,
-        "stage": stage,
-        "step": step,
-        "complete": complete,
-        "model_state": model_state,
-        "optimizer_state": optimizer_state,
-        "sampler_state": sampler_state,
-        "rng": _rng_state(),
-        "log_accum": log_accum,
-        "wall_s": wall_s,
-        "stage_wall_s": stage_wall_s,
-        "summary": summary,
-    }
-
-
-def _plain_hparams(hparams) -> dict:
-    """The model's hparams, checked to be plain values a checkpoint can record and compare."""
-
-    def check(value, key):
-        if isinstance(value, dict):
-            for k, v in value.items():
-                check(v, f"{key}.{k}")
-        elif isinstance(value, (list, tuple)):
-            for i, v in enumerate(value):
-                check(v, f"{key}[{i}]")
-        elif value is not None and not isinstance(value, (bool, int, float, str)):
-            raise NfwmError(
-                f"model.hparams{key} is a {type(value).__name__}: hparams must hold only numbers, strings, "
-                f"booleans, None, lists and dicts"
-            )
-
-    if not isinstance(hparams, dict):
-        raise NfwmError(
-            f"model.hparams must be a dict of the constructor's keyword arguments, got {type(hparams).__name__}"
-        )
-    check(hparams, "")
-    return dict(hparams)
-
-
 def fit(
     model: torch.nn.Module,
     cfg: RunConfig,
@@ -395,7 +275,7 @@ def fit(
     if not stages or len(set(stages)) != len(stages) or not all(isinstance(s, str) for s in stages):
         raise NfwmError(f"model.stages() must be distinct stage names, got {stages!r}")
     ckpt_path, metrics_path = run_dir / checkpoint.FILENAME, run_dir / METRICS
-    identity = dict(model_name=cfg.model.name, hparams=_plain_hparams(getattr(model, "hparams", {})), stages=stages)
+    identity = dict(model_name=cfg.model.name, hparams=plain_hparams(getattr(model, "hparams", {})), stages=stages)
     cfg_dict, cfg_hash = to_dict(cfg), config_hash(cfg)
 
     with contextlib.ExitStack() as stack:
@@ -409,14 +289,16 @@ def fit(
             model.load_state_dict(state["model_state"])
             if state["complete"]:
                 return {**state["summary"], "resumed": True}
-            _set_rng_state(state["rng"])
-            _truncate_metrics(metrics_path, state["stage_index"], state["step"])
+            set_rng_state(state["rng"])
+            truncate_metrics(metrics_path, state["stage_index"], state["step"])
         else:
             _seed_everything(cfg.seed)
             metrics_path.unlink(missing_ok=True)  # lines of a run killed before its first checkpoint
         save_config(cfg, run_dir / CONFIG)
         frames = frames.to(device)  # (N, T, C, H, W)
         motors = None if motors is None else motors.to(device)  # (N, T, M)
+        motor_dim = 0 if motors is None else motors.shape[-1]
+        writer = CheckpointWriter(ckpt_path, identity, frames.shape[2:], motor_dim, cfg_dict, cfg_hash)
         with _SignalGuard() as guard:
             summary = _train(
                 model,
@@ -431,9 +313,7 @@ def fit(
                 progress,
                 ckpt_path,
                 metrics_path,
-                identity,
-                cfg_dict,
-                cfg_hash,
+                writer,
             )
             if guard.pending is not None:  # arrived after the last step: the checkpoint is complete
                 raise TrainingInterrupted(guard.pending, ckpt_path, stages[-1], t.steps)
@@ -488,26 +368,40 @@ def _begin_stage(model, stage: str, si: int, n_sequences: int, cfg: RunConfig, s
     return params, opt, sampler, state["step"], _Accum(state["log_accum"]), state["stage_wall_s"]
 
 
+def _progress_bar(cfg: RunConfig, stage: str, si: int, n_stages: int, step: int, precision: str, progress: bool):
+    """The tqdm bar of stage `si` (0-based) of `n_stages`, starting at `step`; disabled without `progress`."""
+    return tqdm(
+        total=cfg.train.steps,
+        initial=step,
+        desc=f"{cfg.model.name}/{stage} [{si + 1}/{n_stages}]" + (" bf16" if precision == "bfloat16" else ""),
+        disable=not progress,
+        dynamic_ncols=True,
+        mininterval=0.5,
+        leave=True,
+    )
+
+
+def _metrics_line(stage: str, si: int, step: int, means: dict, lr: float, horizon: int, wall: float) -> dict:
+    """One metrics.jsonl line: where training stands, the log averages `means` since the last line,
+    the learning rate and blind horizon of this step, the wall time so far and the time of day."""
+    return {
+        "stage": stage,
+        "stage_index": si,
+        "step": step,
+        **means,
+        "lr": lr,
+        "horizon": horizon,
+        "wall_s": round(wall, 3),
+        "time": round(time.time(), 3),
+    }
+
+
 def _train(
-    model,
-    cfg,
-    stages,
-    frames,
-    motors,
-    device,
-    state,
-    guard,
-    eval_fn,
-    progress,
-    ckpt_path,
-    metrics_path,
-    identity,
-    cfg_dict,
-    cfg_hash,
+    model, cfg, stages, frames, motors, device, state, guard, eval_fn, progress, ckpt_path, metrics_path, writer
 ) -> dict:
     t, n_obs = cfg.train, cfg.data.n_observed
     summary = dict(state["summary"]) if state else {"stages": {}, "wall_s": 0.0, "complete": False, "eval": None}
-    precision = summary["precision"] = _run_precision(t.precision, device, summary if state else None, ckpt_path)
+    precision = summary["precision"] = run_precision(t.precision, device, summary if state else None, ckpt_path)
     wall = state["wall_s"] if state else 0.0
     first, saved_at = 0, None  # saved_at: (stage, step) of the checkpoint on disk
     if state is not None:
@@ -522,15 +416,7 @@ def _train(
         flags = {p: p.requires_grad for p in model.parameters()}
         for p in model.parameters():
             p.requires_grad_(id(p) in ids)
-        bar = tqdm(
-            total=t.steps,
-            initial=step,
-            desc=f"{cfg.model.name}/{stage} [{si + 1}/{len(stages)}]" + (" bf16" if precision == "bfloat16" else ""),
-            disable=not progress,
-            dynamic_ncols=True,
-            mininterval=0.5,
-            leave=True,
-        )
+        bar = _progress_bar(cfg, stage, si, len(stages), step, precision, progress)
         tic = time.perf_counter()
         try:
             while step < t.steps:
@@ -551,16 +437,7 @@ def _train(
                 if step % t.log_every == 0 or step == t.steps or eval_now:
                     toc = time.perf_counter()
                     wall, stage_wall, tic = wall + toc - tic, stage_wall + toc - tic, toc
-                    record = {
-                        "stage": stage,
-                        "stage_index": si,
-                        "step": step,
-                        **accum.means(),
-                        "lr": lr,
-                        "horizon": horizon,
-                        "wall_s": round(wall, 3),
-                        "time": round(time.time(), 3),
-                    }
+                    record = _metrics_line(stage, si, step, accum.means(), lr, horizon, wall)
                     accum = _Accum()
                     if eval_now:
                         last_eval = record["eval"] = _evaluate(eval_fn, model, device)
@@ -585,27 +462,7 @@ def _train(
                     if step == t.steps:
                         summary["stages"][stage]["wall_s"] = stage_wall
                         summary.update(wall_s=wall, complete=complete, eval=last_eval or summary["eval"])
-                    checkpoint.save(
-                        ckpt_path,
-                        _checkpoint_payload(
-                            identity,
-                            frames.shape[2:],
-                            0 if motors is None else motors.shape[-1],
-                            cfg_dict,
-                            cfg_hash,
-                            stage_index=si,
-                            stage=stage,
-                            step=step,
-                            complete=complete,
-                            model_state={k: v.detach().cpu() for k, v in model.state_dict().items()},
-                            optimizer_state=opt.state_dict(),
-                            sampler_state=sampler.state_dict(),
-                            log_accum=accum.state(),
-                            wall_s=wall,
-                            stage_wall_s=stage_wall,
-                            summary=summary,
-                        ),
-                    )
+                    writer.save(model, opt, sampler, accum, si, stage, step, complete, wall, stage_wall, summary)
                     saved_at = (stage, step)
                     if guard.pending is not None and not complete:
                         raise TrainingInterrupted(guard.pending, ckpt_path, stage, step)
