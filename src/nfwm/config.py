@@ -32,7 +32,6 @@ import math
 import re
 import typing
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Literal
 
@@ -44,6 +43,7 @@ except ModuleNotFoundError:  # Python 3.10
 import tomli_w
 
 from .io import NfwmError, atomic_write_text
+from .presets import load_preset, parse_override, shipped_presets  # noqa: F401 (the config API)
 from .runs import run_dir_for
 
 EXPERIMENTS = ("prediction", "catching")
@@ -314,35 +314,7 @@ def to_dict(cfg: RunConfig) -> dict:
 
 
 # ---------------------------------------------------------------------------
-# Presets and overrides.
-
-
-def shipped_presets() -> list[str]:
-    """Names of the presets shipped with the package."""
-    folder = resources.files("nfwm") / "configs"
-    if not folder.is_dir():
-        return []
-    return sorted(p.name[: -len(".toml")] for p in folder.iterdir() if p.name.endswith(".toml"))
-
-
-def load_preset(name_or_path: str | Path) -> dict:
-    """A preset as a dict: a bare name (`quick`) is a shipped preset, anything else a file path."""
-    text = str(name_or_path)
-    is_name = re.fullmatch(r"[A-Za-z0-9_\-]+", text) is not None
-    try:
-        if is_name:
-            data = (resources.files("nfwm") / "configs" / f"{text}.toml").read_bytes()
-        else:
-            data = Path(text).read_bytes()
-    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
-        what = "no shipped preset" if is_name else "no preset file"
-        raise NfwmError(
-            f"{what} {text!r}: use one of {', '.join(shipped_presets())} or the path of a .toml file"
-        ) from None
-    try:
-        return tomllib.loads(data.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise NfwmError(f"preset {text!r} is not valid TOML: {exc}") from None
+# Presets and overrides, layered (reading them: nfwm.presets).
 
 
 def _check_preset(preset: dict, name: str) -> None:
@@ -369,26 +341,6 @@ def _check_named_table(table: dict, path: str, name: str, depth: int) -> None:
         if depth == 2 or not isinstance(value, dict):
             raise _unknown(f"{path}.{key}", [f"{path}.{a}" for a in allowed], f"preset {name}")
         _check_named_table(value, f"{path}.{key}", name, depth + 1)
-
-
-def parse_override(text: str) -> dict:
-    """`a.b.c=value` as a nested dict {a: {b: {c: value}}}; the value is a TOML literal or a bare word."""
-    key, sep, raw = text.partition("=")
-    key, raw = key.strip(), raw.strip()
-    if not sep or not key or not raw:
-        raise NfwmError(f"override {text!r} must look like key=value (e.g. train.lr=1e-3)")
-    parts = key.split(".")
-    if not all(re.fullmatch(r"[A-Za-z0-9_\-]+", p) for p in parts):
-        raise NfwmError(f"override {text!r}: the key must be dotted names of letters, digits, _ or - (e.g. train.lr)")
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        if re.search(r"[\s\"'\[\]{}=,]", raw):
-            raise NfwmError(f'override {text!r}: {raw!r} is not a TOML value; quote strings (key="text")') from None
-        value = raw  # a bare word, e.g. train.device=cuda
-    for part in reversed(parts):
-        value = {part: value}
-    return value
 
 
 def resolve(

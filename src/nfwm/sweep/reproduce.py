@@ -101,13 +101,7 @@ def reproduce(
     table = load_preset(preset)
     specs = grid(table, seeds, experiments, name=f"preset {preset}")
 
-    user_threads = _threads_override(overrides)
-    if executor == "local":
-        threads = user_threads or max(1, _usable_cpus() // (jobs or 1))
-    else:
-        threads = user_threads or slurm.cpus
-    if user_threads is None:
-        overrides.insert(0, f"train.threads={threads}")
+    threads = _run_threads(overrides, executor, jobs, slurm)
     # Every run's config resolved here first: a typo in an override or the preset fails
     # now, in one line, instead of once per run in its train.log.
     for spec in specs:
@@ -124,20 +118,7 @@ def reproduce(
         f"sweep of preset {preset}: {len(specs)} runs in {runs}, {len(finished)} finished, {len(todo)} to run"
         + (f" ({jobs or 1} at a time, {threads} thread(s) each)" if executor == "local" and todo else "")
     )
-    ctx.log(
-        {
-            "event": "sweep_start",
-            "preset": str(preset),
-            "executor": executor,
-            "jobs": jobs,
-            "runs": len(specs),
-            "finished": len(finished),
-            "to_run": len(todo),
-            "overrides": overrides,
-            "host": socket.gethostname(),
-            "pid": os.getpid(),
-        }
-    )
+    ctx.log(_sweep_start_event(preset, executor, jobs, specs, finished, todo, overrides))
     t0 = time.monotonic()
     statuses = {s.key: "finished" for s in finished}
     stopped = 0
@@ -165,6 +146,35 @@ def reproduce(
         return SweepResult(statuses, None, 128 + stop.signum)
     statuses.update(done)
     return _finish(ctx, len(specs), statuses, stopped, t0, report)
+
+
+def _run_threads(overrides: list, executor: str, jobs: int | None, slurm: SlurmOptions) -> int:
+    """The threads of each run: a `train.threads=` override, else the usable CPUs shared by the
+    `jobs` local runs (Slurm: the CPUs of a task), which is then put first in `overrides`."""
+    user_threads = _threads_override(overrides)
+    if executor == "local":
+        threads = user_threads or max(1, _usable_cpus() // (jobs or 1))
+    else:
+        threads = user_threads or slurm.cpus
+    if user_threads is None:
+        overrides.insert(0, f"train.threads={threads}")
+    return threads
+
+
+def _sweep_start_event(preset, executor: str, jobs: int | None, specs, finished, todo, overrides) -> dict:
+    """The sweep.jsonl line that opens a sweep: the preset, executor, run counts, overrides, host and pid."""
+    return {
+        "event": "sweep_start",
+        "preset": str(preset),
+        "executor": executor,
+        "jobs": jobs,
+        "runs": len(specs),
+        "finished": len(finished),
+        "to_run": len(todo),
+        "overrides": overrides,
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+    }
 
 
 def _check_arguments(executor: str, jobs: int | None, device: str | None, slurm: SlurmOptions) -> None:

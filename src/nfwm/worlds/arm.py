@@ -248,6 +248,11 @@ class ArmParams:
                 getattr(self, lo),
                 f"<= {hi} {getattr(self, hi)} joint by joint",
             )
+        self._check_geometry()
+
+    def _check_geometry(self) -> None:
+        """The checks that tie lengths together: the arm within the field at every joint angle, the
+        ball's starts under the top and above the catch line, its drift inside the field's width."""
         # The hand-in-field guarantee (module docstring): both bounds are exact at a corner
         # of the joint-limit box when limit1 <= pi/2 and limit1 + limit2 <= pi.
         a1, a2 = self.joint_limit_rad

@@ -88,6 +88,22 @@ def catch_accuracy(predictor: CatchPredictor, views: Tensor, caught: Tensor, tar
     }
 
 
+def _data_summary(world, rollout, cs) -> dict:
+    """data.json of the catch predictor's stage: its training episodes (exploratory, counterfactual
+    and ball-removed), how often they catch, and the target it is trained on."""
+    return {
+        "n_episodes": len(rollout.frames),
+        "n_exploratory": cs.n_episodes,
+        "counterfactual_balls": cs.counterfactual_balls,
+        "ball_removed_fraction": cs.ball_removed_fraction,
+        "catch_fraction": catch_rate(rollout),
+        "caught_fraction_of_steps": float(rollout.caught.float().mean()),
+        "target": cs.target,
+        "target_sigma_m": cs.target_sigma_m or world.params.soft_catch_sigma_m,
+        "target_catch_weight": cs.target_catch_weight,
+    }
+
+
 def catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, device, progress):
     """Stage 2: train (or load) the catch predictor; returns it frozen, its metrics and two wall times.
 
@@ -110,20 +126,7 @@ def catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, dev
             rollout = predictor_episodes(world, cs.n_episodes, derive_seed(cfg.seed, "catch_episodes"), n_obs, cs)
             views = views_of(world_model, rollout, n_obs, device)
             # Kept beside the checkpoint: a resumed run reports it without rebuilding the data.
-            atomic_write_json(
-                cp_dir / "data.json",
-                {
-                    "n_episodes": len(rollout.frames),
-                    "n_exploratory": cs.n_episodes,
-                    "counterfactual_balls": cs.counterfactual_balls,
-                    "ball_removed_fraction": cs.ball_removed_fraction,
-                    "catch_fraction": catch_rate(rollout),
-                    "caught_fraction_of_steps": float(rollout.caught.float().mean()),
-                    "target": cs.target,
-                    "target_sigma_m": cs.target_sigma_m or world.params.soft_catch_sigma_m,
-                    "target_catch_weight": cs.target_catch_weight,
-                },
-            )
+            atomic_write_json(cp_dir / "data.json", _data_summary(world, rollout, cs))
             built["data"] = LabelledViews(
                 frames=views, labels=catch_targets(world, rollout, cs.target, cs.target_sigma_m, cs.target_catch_weight)
             )
