@@ -54,6 +54,32 @@ def test_write_figures_writes_all_from_a_complete_runs_dir(runs, tmp_path):
     assert sorted(p.name for p in paths) == sorted(f"{n}.{e}" for n in figures.FIGURES for e in ("pdf", "png"))
 
 
+def test_loss_curve_of_a_latent_lstm_stage_is_its_held_out_pixel_mse(tmp_path):
+    """The VAE-LSTM's LSTM stage trains on next latents: Fig. 5 draws that stage's held-out
+    evaluations; a model whose last stage logs the pixel loss is drawn from it."""
+    from nfwm.io import atomic_write_jsonl
+
+    rows = [
+        {"stage": "vae", "stage_index": 0, "step": 10, "loss": 1.0, "eval": {"test_blind_mse": 9.0}},
+        {"stage": "lstm", "stage_index": 1, "step": 10, "loss": 0.5, "latent_mse": 0.5},
+        {
+            "stage": "lstm",
+            "stage_index": 1,
+            "step": 20,
+            "loss": 0.4,
+            "latent_mse": 0.4,
+            "eval": {"test_blind_mse": 3e-3},
+        },
+    ]
+    atomic_write_jsonl(tmp_path / "latent" / "world_model" / "metrics.jsonl", rows)
+    steps, values, held_out = figures.training_curve(tmp_path / "latent")
+    assert steps.tolist() == [20] and values.tolist() == [3e-3] and held_out
+    pixel = [{"stage": "field", "stage_index": 0, "step": s, "loss": 0.1, "blind_mse": 0.1 / s} for s in (10, 20)]
+    atomic_write_jsonl(tmp_path / "pixel" / "world_model" / "metrics.jsonl", pixel)
+    steps, values, held_out = figures.training_curve(tmp_path / "pixel")
+    assert steps.tolist() == [10, 20] and values.tolist() == [0.01, 0.005] and not held_out
+
+
 def test_common_steps_and_references():
     steps, vals = figures.curves_on_common_steps(
         [(np.array([1, 2, 3]), np.array([1.0, 2.0, 3.0])), (np.array([2, 3]), np.array([20.0, 30.0]))]

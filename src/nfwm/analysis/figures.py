@@ -117,12 +117,12 @@ def curves_on_common_steps(curves: list[tuple[np.ndarray, np.ndarray]]) -> tuple
     return np.asarray(steps), out
 
 
-def band(ax, x, values: np.ndarray, colour, label, linestyle="-", log=False):
+def band(ax, x, values: np.ndarray, colour, label, linestyle="-", log=False, marker=None):
     """Median line and 25-75th percentile band over the first axis of values (n, S)."""
     with np.errstate(all="ignore"), _quiet():
         med = np.nanmedian(values, axis=0)
         lo, hi = np.nanpercentile(values, [25, 75], axis=0)
-    ax.plot(x, med, color=colour, linestyle=linestyle, label=label, lw=1.5)
+    ax.plot(x, med, color=colour, linestyle=linestyle, label=label, lw=1.5, marker=marker, ms=3)
     if len(values) > 1:
         ax.fill_between(x, lo, hi, color=colour, alpha=0.2, lw=0)
     if log:
@@ -288,20 +288,31 @@ def fig_policy_learning(runs_dir, out_dir, notes: list | None = None) -> list[Pa
 # --------------------------------------------------------------------------- Fig. 5
 
 
-def training_curve(run_dir: Path) -> tuple[np.ndarray, np.ndarray] | None:
-    """(steps, pixel MSE) of a world model's prediction stage from world_model/metrics.jsonl:
-    the rows of the last stage that logs blind_mse (the VAE-LSTM's LSTM stage, the field's only one)."""
-    rows = [r for r in read_jsonl(run_dir / "world_model" / "metrics.jsonl") if "blind_mse" in r]
-    if not rows:
+def training_curve(run_dir: Path) -> tuple[np.ndarray, np.ndarray, bool] | None:
+    """(steps, pixel MSE, held out) of a world model's prediction stage from world_model/metrics.jsonl: the
+    rows of the last stage that logs blind_mse (the pixel-loss VAE-LSTM's LSTM stage, the field's
+    only one); for a model whose last stage trains on another loss (the VAE-LSTM's next-latent
+    MSE), that stage's held-out evaluations (`eval.test_blind_mse`) instead (held out = True)."""
+    rows = read_jsonl(run_dir / "world_model" / "metrics.jsonl")
+    key = "blind_mse"
+    picked = [r for r in rows if key in r]
+    held_out = not picked
+    if held_out:
+        picked = [r for r in rows if isinstance(r.get("eval"), dict) and "test_blind_mse" in r["eval"]]
+        picked = [{**r, key: r["eval"]["test_blind_mse"]} for r in picked]
+    if not picked:
         return None
     last = max(r["stage_index"] for r in rows)
-    rows = [r for r in rows if r["stage_index"] == last]
-    return np.array([r["step"] for r in rows]), np.array([r["blind_mse"] for r in rows], dtype=np.float64)
+    picked = [r for r in picked if r["stage_index"] == last]
+    if not picked:
+        return None
+    return np.array([r["step"] for r in picked]), np.array([r[key] for r in picked], dtype=np.float64), held_out
 
 
 def fig_loss_curves(runs_dir, out_dir, notes: list | None = None) -> list[Path]:
-    """Fig. 5: training pixel MSE of the world models over steps, median and IQR band over seeds,
-    ballistic (Exp. 1) and arm (Exp. 2), neural field vs VAE-LSTM."""
+    """Fig. 5: pixel MSE of the world models over their prediction stage's steps, median and IQR band
+    over seeds, ballistic (Exp. 1) and arm (Exp. 2), neural field vs VAE-LSTM: the training loss, or
+    for the VAE-LSTM, whose LSTM stage trains on next latents, its held-out evaluations."""
     panels = []
     for exp, world in (("prediction", "ballistic"), ("catching", "arm")):
         by = runs_of(runs_dir, exp, world, PAPER_MODELS, need="world_model/metrics.jsonl")
@@ -318,11 +329,13 @@ def fig_loss_curves(runs_dir, out_dir, notes: list | None = None) -> list[Path]:
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     for ax, (world, got) in zip(axes, panels):
         for m, cs in got.items():
-            x, v = curves_on_common_steps(cs)
-            band(ax, x, v, COLOURS[m], f"{LABELS[m]} (n={len(cs)})", log=True)
+            held_out = [c for c in cs if c[2]]  # curves of held-out evaluations, not of the training loss
+            x, v = curves_on_common_steps([c[:2] for c in cs])
+            kind = ", held-out" if held_out else ""
+            band(ax, x, v, COLOURS[m], f"{LABELS[m]} (n={len(cs)}{kind})", log=True, marker="o" if held_out else None)
         ax.set_title(world, fontsize=9)
         ax.set_xlabel("training step (prediction stage)")
-        ax.set_ylabel("training pixel MSE (blind steps)")
+        ax.set_ylabel("pixel MSE, blind steps")
         ax.legend(fontsize=7, frameon=False)
     return save(fig, out_dir, "fig5_loss_curves")
 
