@@ -143,6 +143,16 @@ class RunConfig:
     def blind_steps(self) -> int:
         return self.data.seq_len - self.data.n_observed
 
+    def identity(self) -> dict:
+        """What names the run, as metrics.json opens with it."""
+        return {
+            "experiment": self.experiment,
+            "world": self.world,
+            "model": self.model.name,
+            "seed": self.seed,
+            "preset": self.preset,
+        }
+
 
 SECTION_CLASSES = {"data": DataConfig, "train": TrainConfig, "model": ModelConfig}
 

@@ -159,11 +159,7 @@ def _finish(
         result["vae_reconstruction"] = reconstruction(model, test.frames, device)
     t_eval = time.perf_counter() - t1
     out = {
-        "experiment": cfg.experiment,
-        "world": cfg.world,
-        "model": cfg.model.name,
-        "seed": cfg.seed,
-        "preset": cfg.preset,
+        **cfg.identity(),
         "n_params": count_parameters(model),
         "n_test": int(len(test.frames)),
         "n_observed": n_obs,

@@ -189,11 +189,7 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     # ---- rollouts.npz, then metrics.json (last) ---------------------------------------------
     atomic_savez(run_dir / "rollouts.npz", **rollout_arrays(test, world_model, n_obs, s, deployed, device))
     out = {
-        "experiment": cfg.experiment,
-        "world": cfg.world,
-        "model": cfg.model.name,
-        "seed": cfg.seed,
-        "preset": cfg.preset,
+        **cfg.identity(),
         "n_observed": n_obs,
         "episode_steps": T,
         "frame": list(world.frame_shape[1:]),
