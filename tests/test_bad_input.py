@@ -39,6 +39,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import nfwm.envs  # noqa: F401  (registers the envs)
+from cli_argv import reproduce_args, train_args
 from nfwm import checkpoint, config
 from nfwm import data as datasets
 from nfwm.cli import main
@@ -114,25 +115,15 @@ def train_argv(
     seed: int = 0,
     tiny: bool = True,
 ) -> list[str]:
-    argv = [
-        "train",
-        "--experiment",
-        experiment,
-        "--model",
-        model,
-        "--seed",
-        str(seed),
-        "--preset",
-        str(preset),
-        "--runs",
-        str(runs),
-        "--no-progress",
-    ]
-    if world:
-        argv += ["--world", world]
-    for text in (TINY if tiny else []) + list(sets):
-        argv += ["--set", text]
-    return argv
+    return train_args(
+        runs,
+        preset=preset,
+        experiment=experiment,
+        world=world,
+        model=model,
+        seed=seed,
+        sets=(TINY if tiny else []) + list(sets),
+    )
 
 
 def written(runs: Path) -> list[str]:
@@ -232,11 +223,7 @@ def test_malformed_preset_toml_is_one_line_naming_the_position(capsys, dirs, rel
         assume(_breaks(text))
         folder = dirs.new()
         path, runs = write_preset(folder, text=text), folder / "runs"
-        argv = (
-            train_argv(runs, preset=path)
-            if command == "train"
-            else ["reproduce", "--preset", str(path), "--runs", str(runs), "--no-progress"]
-        )
+        argv = train_argv(runs, preset=path) if command == "train" else reproduce_args(path, runs)
         msg = cli_error(capsys, argv, runs)
         assert str(path) in msg and "not valid TOML" in msg
         assert any(w in msg for w in ("line", "position", "end of document")), msg
@@ -305,7 +292,7 @@ def test_unknown_keys_are_named_in_one_line(capsys, dirs, reliability):
         if command == "train":
             argv = train_argv(runs, *sets, preset=path)
         else:
-            argv = ["reproduce", "--preset", str(path), "--runs", str(runs), "--no-progress"]
+            argv = reproduce_args(path, runs)
             for text in sets:
                 argv += ["--set", text]
         msg = cli_error(capsys, argv, runs)
@@ -536,21 +523,7 @@ def test_reproduce_refuses_a_bad_world_parameter_before_training(capsys, tmp_pat
         "bad input", "height=-3 in a preset's data.world, through `nfwm reproduce`", bug=WORLD_WRITES
     ) as r:
         r.trials = 1
-        cli_error(
-            capsys,
-            [
-                "reproduce",
-                "--preset",
-                str(path),
-                "--runs",
-                str(runs),
-                "--no-progress",
-                "--no-report",
-                "--set",
-                "train.threads=1",
-            ],
-            runs,
-        )
+        cli_error(capsys, reproduce_args(path, runs, "--no-report", "--set", "train.threads=1"), runs)
         r.outcome = "exit 2 before any training, nothing written"
 
 
@@ -568,21 +541,7 @@ def test_reproduce_refuses_an_unknown_model_in_the_sweep_table(capsys, tmp_path,
         "bad input", "unknown model name in a preset's [sweep] table, through `nfwm reproduce`", bug=SWEEP_NAMES
     ) as r:
         r.trials = 1
-        msg = cli_error(
-            capsys,
-            [
-                "reproduce",
-                "--preset",
-                str(path),
-                "--runs",
-                str(runs),
-                "--no-progress",
-                "--no-report",
-                "--set",
-                "train.threads=1",
-            ],
-            runs,
-        )
+        msg = cli_error(capsys, reproduce_args(path, runs, "--no-report", "--set", "train.threads=1"), runs)
         assert "transformer" in msg
         r.outcome = "exit 2 before any training, nothing written"
 
@@ -632,9 +591,7 @@ def test_bad_sweep_settings_are_named_in_one_line(capsys, dirs, reliability):
             )
             table["sweep"][key], named = value, f"sweep.{key}"
         path = write_preset(folder, table)
-        msg = cli_error(
-            capsys, ["reproduce", "--preset", str(path), "--runs", str(runs), "--no-progress", *argv_extra], runs
-        )
+        msg = cli_error(capsys, reproduce_args(path, runs, *argv_extra), runs)
         assert named in msg, msg
         r.trials += 1
 

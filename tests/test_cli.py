@@ -7,6 +7,7 @@ import sys
 
 import pytest
 
+from cli_argv import train_args
 from nfwm.cli import main
 
 TINY_PREDICTION = [
@@ -71,19 +72,7 @@ def test_models_prints_every_model(capsys):
 def test_train_prediction_tiny(tmp_path):
     runs = tmp_path / "runs"
     code, out, err = nfwm(
-        "train",
-        "--experiment",
-        "prediction",
-        "--world",
-        "ballistic",
-        "--model",
-        "neural_field",
-        "--seed",
-        "0",
-        "--runs",
-        str(runs),
-        *TINY_PREDICTION,
-        env=str(tmp_path / "cache"),
+        *train_args(runs, world="ballistic", progress=True), *TINY_PREDICTION, env=str(tmp_path / "cache")
     )
     assert code == 0, err
     run = runs / "prediction" / "ballistic" / "neural_field" / "seed0"
@@ -95,19 +84,7 @@ def test_train_prediction_tiny(tmp_path):
     # A second call finds the run finished and does not train again.
     mtime = (run / "metrics.json").stat().st_mtime_ns
     code, out, err = nfwm(
-        "train",
-        "--experiment",
-        "prediction",
-        "--world",
-        "ballistic",
-        "--model",
-        "neural_field",
-        "--seed",
-        "0",
-        "--runs",
-        str(runs),
-        *TINY_PREDICTION,
-        env=str(tmp_path / "cache"),
+        *train_args(runs, world="ballistic", progress=True), *TINY_PREDICTION, env=str(tmp_path / "cache")
     )
     assert code == 0 and (run / "metrics.json").stat().st_mtime_ns == mtime
 
@@ -116,20 +93,7 @@ def test_train_prediction_tiny(tmp_path):
 def test_train_prediction_tiny_baselines(tmp_path, model):
     """The paper's VAE-LSTM (latent LSTM stage), its pixel-loss variant and the ConvLSTM, tiny, through the CLI."""
     runs = tmp_path / "runs"
-    code, out, err = nfwm(
-        "train",
-        "--experiment",
-        "prediction",
-        "--world",
-        "ballistic",
-        "--model",
-        model,
-        "--seed",
-        "0",
-        "--runs",
-        str(runs),
-        *TINY_PREDICTION,
-    )
+    code, out, err = nfwm(*train_args(runs, world="ballistic", model=model, progress=True), *TINY_PREDICTION)
     assert code == 0, err
     run = runs / "prediction" / "ballistic" / model / "seed0"
     metrics = json.loads((run / "metrics.json").read_text())
@@ -163,18 +127,7 @@ def test_train_catching_tiny_baselines(tmp_path, model):
     path = tmp_path / "tiny.toml"
     path.write_text(tomli_w.dumps(preset))
     runs = tmp_path / "runs"
-    code, out, err = nfwm(
-        "train",
-        "--experiment",
-        "catching",
-        "--model",
-        model,
-        "--preset",
-        str(path),
-        "--runs",
-        str(runs),
-        "--no-progress",
-    )
+    code, out, err = nfwm(*train_args(runs, preset=path, experiment="catching", model=model))
     assert code == 0, err
     metrics = json.loads((runs / "catching" / "arm" / model / "seed0" / "metrics.json").read_text())
     assert metrics["model"] == model and 0.0 <= metrics["catch_rate"] <= 1.0 and metrics["n_episodes"] == 6

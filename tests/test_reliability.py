@@ -40,6 +40,7 @@ import numpy as np
 import pytest
 import torch
 
+from cli_argv import NFWM, reproduce_args, train_args
 from nfwm import checkpoint
 from nfwm import data as datasets
 from nfwm.analysis import macros
@@ -164,45 +165,11 @@ def child_env(cache: Path) -> dict:
 def train_argv(
     preset: Path, runs: Path, experiment: str = "prediction", model: str = "neural_field", seed: int = 0, sets=()
 ) -> list[str]:
-    argv = [
-        sys.executable,
-        "-m",
-        "nfwm",
-        "train",
-        "--experiment",
-        experiment,
-        "--model",
-        model,
-        "--seed",
-        str(seed),
-        "--preset",
-        str(preset),
-        "--runs",
-        str(runs),
-        "--no-progress",
-    ]
-    for text in sets:
-        argv += ["--set", text]
-    return argv
+    return NFWM + train_args(runs, preset=preset, experiment=experiment, model=model, seed=seed, sets=sets)
 
 
 def reproduce_argv(preset: Path, runs: Path, *extra: str) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "nfwm",
-        "reproduce",
-        "--preset",
-        str(preset),
-        "--runs",
-        str(runs),
-        "--no-progress",
-        "--set",
-        "train.threads=1",
-        "--jobs",
-        "1",
-        *extra,
-    ]
+    return NFWM + reproduce_args(preset, runs, "--set", "train.threads=1", "--jobs", "1", *extra)
 
 
 _STARTED: list[subprocess.Popen] = []

@@ -11,12 +11,12 @@ with the real `nfwm train` on a tiny config of four runs, followed by the report
 import json
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
+from cli_argv import NFWM, reproduce_args
 from nfwm.io import read_jsonl
 from nfwm.runs import run_dir_for
 from test_sweep import PRESET, calls_of, cli_command, write_fake_train
@@ -135,23 +135,7 @@ def test_slurm_sweep_with_the_real_train_command_then_the_report(tmp_path, slurm
     preset = tmp_path / "tiny.toml"
     preset.write_text(REAL_PRESET)
     runs = tmp_path / "runs"
-    cmd = [
-        sys.executable,
-        "-m",
-        "nfwm",
-        "reproduce",
-        "--preset",
-        str(preset),
-        "--runs",
-        str(runs),
-        "--executor",
-        "slurm",
-        "--time-min",
-        "10",
-        "--cpus",
-        "1",
-        "--no-progress",
-    ]
+    cmd = NFWM + reproduce_args(preset, runs, "--executor", "slurm", "--time-min", "10", "--cpus", "1")
     out = subprocess.run(cmd, capture_output=True, text=True, env=slurm_env, cwd=tmp_path, timeout=150)
     assert out.returncode == 0, out.stdout + out.stderr
     for model in ("neural_field", "vae_lstm"):
