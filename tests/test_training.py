@@ -145,12 +145,17 @@ def make_model(**hparams):
     return TinyField(**hparams)
 
 
+def metric_lines(run: Path) -> list[tuple]:
+    """(stage, step, global_step, loss) of each metrics.jsonl line: what a resume must write again."""
+    return [(r["stage"], r["step"], r["global_step"], r["loss"]) for r in read_jsonl(run / "metrics.jsonl")]
+
+
 def reference(tmp_path_factory, **train):
     """Weights and metrics of an uninterrupted run."""
     run = tmp_path_factory.mktemp("reference")
     model = make_model()
     fit(model, tiny_cfg(**train), run, make_data(), progress=False)
-    return model.state_dict(), [(r["stage"], r["step"], r["loss"]) for r in read_jsonl(run / "metrics.jsonl")]
+    return model.state_dict(), metric_lines(run)
 
 
 @pytest.fixture(scope="module")
@@ -323,7 +328,7 @@ def test_signal_checkpoints_the_current_step_and_resumes_exactly(tmp_path_factor
     out = fit(resumed, tiny_cfg(), run, make_data(), progress=False)
     assert out["resumed"] and resumed.calls == 40 - 23
     assert_same_weights(resumed.state_dict(), ref_weights)
-    assert [(r["stage"], r["step"], r["loss"]) for r in read_jsonl(run / "metrics.jsonl")] == ref_lines
+    assert metric_lines(run) == ref_lines
 
 
 def test_resume_truncates_metrics_logged_after_the_checkpoint(tmp_path, ref_default):
@@ -336,7 +341,7 @@ def test_resume_truncates_metrics_logged_after_the_checkpoint(tmp_path, ref_defa
     with open(tmp_path / "metrics.jsonl", "a") as f:
         f.write('{"stage": "field", "stage_index": 0, "step": 15, "loss": -1.0}\n{"stage": "fi')
     fit(make_model(), tiny_cfg(), tmp_path, make_data(), progress=False)
-    assert [(r["stage"], r["step"], r["loss"]) for r in read_jsonl(tmp_path / "metrics.jsonl")] == ref_lines
+    assert metric_lines(tmp_path) == ref_lines
 
 
 def test_resume_ignores_execution_settings(tmp_path_factory, ref_default):
@@ -395,9 +400,9 @@ def test_bfloat16_training_keeps_float32_weights_and_records_its_precision(tmp_p
     assert out["precision"] == "bfloat16"
     assert checkpoint.read(tmp_path / "checkpoint.pt")["summary"]["precision"] == "bfloat16"
     assert all(p.dtype == torch.float32 for p in model.parameters())
-    lines = [(r["stage"], r["step"], r["loss"]) for r in read_jsonl(tmp_path / "metrics.jsonl")]
-    assert [line[:2] for line in lines] == [line[:2] for line in ref_lines]
-    losses, ref = torch.tensor([line[2] for line in lines]), torch.tensor([line[2] for line in ref_lines])
+    lines = metric_lines(tmp_path)
+    assert [line[:3] for line in lines] == [line[:3] for line in ref_lines]
+    losses, ref = torch.tensor([line[3] for line in lines]), torch.tensor([line[3] for line in ref_lines])
     assert torch.isfinite(losses).all() and not torch.equal(losses, ref)  # it did run in bfloat16
     # The first logged losses (same weights, same batches, up to 5 steps apart) agree to bfloat16's rounding.
     torch.testing.assert_close(losses[0], ref[0], rtol=2e-2, atol=0)
@@ -533,8 +538,7 @@ def test_resume_after_sigkill_is_bit_identical(tmp_path_factory, ref_slow):
     out = fit(resumed, tiny_cfg(**SLOW_RUN), run, make_data(), progress=False)
     assert out["resumed"] and resumed.calls == 100 - saved["step"]
     assert_same_weights(resumed.state_dict(), ref_weights)
-    lines = [(r["stage"], r["step"], r["loss"]) for r in read_jsonl(run / "metrics.jsonl")]
-    assert lines == ref_lines  # no duplicated steps after the truncation, same losses
+    assert metric_lines(run) == ref_lines  # no duplicated steps after the truncation, same losses
 
 
 def test_sigterm_checkpoints_and_exits_with_the_requeue_status(tmp_path_factory, ref_slow):

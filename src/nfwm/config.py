@@ -51,7 +51,10 @@ SECTIONS = ("data", "train", "model", "extra")
 # Keys a preset may hold at its top level besides the experiment tables.
 PRESET_TOP_KEYS = ("sweep", "description")
 # Settings that change how a run is executed or logged, never the weights it trains.
-NOT_HASHED = {"preset": None, "train": ("device", "threads", "log_every", "eval_every", "checkpoint_every")}
+NOT_HASHED = {
+    "preset": None,
+    "train": ("device", "threads", "log_every", "eval_every", "checkpoint_every", "tensorboard"),
+}
 
 
 @dataclass
@@ -106,6 +109,9 @@ class TrainConfig:
     convolutions and matmuls in bfloat16; the weights, the optimiser and the loss stay float32);
     "auto" takes bfloat16 on a CPU with AMX tiles, where it is faster, and float32 elsewhere
     (docs/performance.md). Evaluation always runs in float32. A resumed run keeps its precision."""
+    tensorboard: bool = False
+    """Also write the metrics.jsonl numbers as TensorBoard scalars into <run_dir>/tensorboard/, at
+    the global step (needs the tensorboard package)."""
 
 
 @dataclass

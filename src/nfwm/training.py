@@ -16,9 +16,11 @@ n_observed + horizon frames.
 
 A run directory holds `checkpoint.pt` (see `nfwm.checkpoint`; what `fit` writes into it
 and restores from it: `nfwm.resume`), `metrics.jsonl`
-(one line every log_every steps) and `config.toml`. Calling `fit` again on the
-same directory resumes from the checkpoint and, on the CPU, ends with weights
-bit-identical to an uninterrupted run; a finished run returns at once.
+(one line every log_every steps, each with the stage's `step` and the run's `global_step`),
+`config.toml` and, with train.tensorboard, `tensorboard/` (the same numbers as TensorBoard
+scalars at the global step). Calling `fit` again on the same directory resumes from the
+checkpoint and, on the CPU, ends with weights bit-identical to an uninterrupted run and the
+same metrics lines; a finished run returns at once.
 
 Signals: SIGTERM and SIGUSR2 (a scheduler's preemption notice) and SIGINT (Ctrl-C)
 let the current step finish, write a checkpoint and raise `TrainingInterrupted`
@@ -50,6 +52,7 @@ from .resume import CheckpointWriter, plain_hparams, run_precision, set_rng_stat
 
 METRICS = "metrics.jsonl"
 CONFIG = "config.toml"
+TENSORBOARD = "tensorboard"
 LOCK = ".train.lock"
 EXIT_REQUEUE = 143  # 128 + SIGTERM: the run stopped cleanly and can be requeued
 EXIT_INTERRUPTED = 130  # 128 + SIGINT
@@ -92,6 +95,11 @@ def lr_at(step: int, t: TrainConfig) -> float:
         return t.lr
     progress = (step - t.warmup_steps) / max(1, t.steps - t.warmup_steps)  # in [0, 1)
     return t.lr * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def global_step(stage_index: int, step: int, t: TrainConfig) -> int:
+    """Steps taken over all stages of a fit at `step` of stage `stage_index` (each stage runs t.steps)."""
+    return stage_index * t.steps + step
 
 
 def horizon_at(step: int, cfg: RunConfig) -> int:
@@ -270,6 +278,7 @@ def fit(
     if t.threads > 0:
         torch.set_num_threads(t.threads)
     device = resolve_device(t.device)
+    writer_class = summary_writer_class() if t.tensorboard else None  # a missing package fails here
     frames, motors = _training_arrays(train_data, cfg)
     stages = list(model.stages())
     if not stages or len(set(stages)) != len(stages) or not all(isinstance(s, str) for s in stages):
@@ -295,6 +304,7 @@ def fit(
             _seed_everything(cfg.seed)
             metrics_path.unlink(missing_ok=True)  # lines of a run killed before its first checkpoint
         save_config(cfg, run_dir / CONFIG)
+        board = _tensorboard(stack, writer_class, run_dir, state, t) if t.tensorboard else None
         frames = frames.to(device)  # (N, T, C, H, W)
         motors = None if motors is None else motors.to(device)  # (N, T, M)
         motor_dim = 0 if motors is None else motors.shape[-1]
@@ -312,7 +322,7 @@ def fit(
                 eval_fn,
                 progress,
                 ckpt_path,
-                metrics_path,
+                MetricsLog(metrics_path, board),
                 writer,
             )
             if guard.pending is not None:  # arrived after the last step: the checkpoint is complete
@@ -381,13 +391,17 @@ def _progress_bar(cfg: RunConfig, stage: str, si: int, n_stages: int, step: int,
     )
 
 
-def _metrics_line(stage: str, si: int, step: int, means: dict, lr: float, horizon: int, wall: float) -> dict:
-    """One metrics.jsonl line: where training stands, the log averages `means` since the last line,
-    the learning rate and blind horizon of this step, the wall time so far and the time of day."""
+def _metrics_line(
+    stage: str, si: int, step: int, global_step: int, means: dict, lr: float, horizon: int, wall: float
+) -> dict:
+    """One metrics.jsonl line: where training stands (the stage's step and the fit's global step),
+    the log averages `means` since the last line, the learning rate and blind horizon of this step,
+    the wall time so far and the time of day."""
     return {
         "stage": stage,
         "stage_index": si,
         "step": step,
+        "global_step": global_step,
         **means,
         "lr": lr,
         "horizon": horizon,
@@ -396,9 +410,68 @@ def _metrics_line(stage: str, si: int, step: int, means: dict, lr: float, horizo
     }
 
 
-def _train(
-    model, cfg, stages, frames, motors, device, state, guard, eval_fn, progress, ckpt_path, metrics_path, writer
-) -> dict:
+# ---------------------------------------------------------------------------
+# Logging: metrics.jsonl, and the same numbers as TensorBoard scalars.
+
+RUN_SCALARS = ("lr", "horizon", "wall_s")
+"""Numbers of a metrics line drawn as one curve over the whole fit; the others go under "{stage}/"."""
+NOT_SCALARS = ("stage", "stage_index", "step", "global_step", "time")
+
+
+def summary_writer_class():
+    """torch's TensorBoard SummaryWriter, or a one-line NfwmError naming the package to install."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise NfwmError(
+            "train.tensorboard = true needs the tensorboard package: pip install tensorboard "
+            "(or pip install nfwm[tensorboard]), or set train.tensorboard = false"
+        ) from None
+    return SummaryWriter
+
+
+def scalars(record: dict) -> dict[str, float]:
+    """The numbers of a metrics line under TensorBoard names: "lr", "horizon", "wall_s" as they are,
+    the others under "{stage}/", nested dicts flattened with "/" ("field/eval/test_blind_mse")."""
+    out = {}
+
+    def add(prefix: str, d: dict) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                add(f"{prefix}{k}/", v)
+            elif isinstance(v, (int, float)) and not isinstance(v, bool):
+                out[f"{prefix}{k}"] = float(v)
+
+    add("", {k: v for k, v in record.items() if k in RUN_SCALARS})
+    add(f"{record['stage']}/", {k: v for k, v in record.items() if k not in RUN_SCALARS + NOT_SCALARS})
+    return out
+
+
+class MetricsLog:
+    """Appends each metrics line to metrics.jsonl and, given a SummaryWriter `board`, writes its
+    scalars at the line's global step (flushed at once, so a killed run loses none before its checkpoint)."""
+
+    def __init__(self, path: Path, board=None):
+        self.path, self.board = path, board
+
+    def write(self, record: dict) -> None:
+        append_jsonl(self.path, record)
+        if self.board is not None:
+            for name, value in scalars(record).items():
+                self.board.add_scalar(name, value, record["global_step"])
+            self.board.flush()
+
+
+def _tensorboard(stack: contextlib.ExitStack, writer_class, run_dir: Path, state: dict | None, t: TrainConfig):
+    """The run's SummaryWriter, closed with the stack. purge_step hides the scalars that a killed run
+    wrote after its checkpoint (they are written again) or, for a fresh run, every older one."""
+    purge = 0 if state is None else global_step(state["stage_index"], state["step"], t) + 1
+    board = writer_class(log_dir=str(run_dir / TENSORBOARD), purge_step=purge)
+    stack.callback(board.close)
+    return board
+
+
+def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, progress, ckpt_path, log, writer) -> dict:
     t, n_obs = cfg.train, cfg.data.n_observed
     summary = dict(state["summary"]) if state else {"stages": {}, "wall_s": 0.0, "complete": False, "eval": None}
     precision = summary["precision"] = run_precision(t.precision, device, summary if state else None, ckpt_path)
@@ -437,11 +510,11 @@ def _train(
                 if step % t.log_every == 0 or step == t.steps or eval_now:
                     toc = time.perf_counter()
                     wall, stage_wall, tic = wall + toc - tic, stage_wall + toc - tic, toc
-                    record = _metrics_line(stage, si, step, accum.means(), lr, horizon, wall)
+                    record = _metrics_line(stage, si, step, global_step(si, step, t), accum.means(), lr, horizon, wall)
                     accum = _Accum()
                     if eval_now:
                         last_eval = record["eval"] = _evaluate(eval_fn, model, device)
-                    append_jsonl(metrics_path, record)
+                    log.write(record)
                     bar.set_postfix(loss=f"{record['loss']:.3e}", h=horizon, refresh=False)
                     summary["stages"][stage] = {
                         "final_loss": record["loss"],
