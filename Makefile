@@ -6,9 +6,15 @@
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
-# The CPU build of torch that this machine kind keeps on disk. GPU users install
-# their own build first (see README); pip then keeps it, since nfwm needs torch>=2.3.
+# Which torch the venv gets, if it has none yet (see README, "Install"):
+# - by default TORCH_PIN from pip's configured index: on the CI and development machines
+#   that is a CPU wheel kept on disk;
+# - on another Linux machine without CUDA, `make TORCH_INDEX=https://download.pytorch.org/whl/cpu`
+#   takes the CPU wheel from PyTorch's index (pip's default index would bring the CUDA build);
+# - on a GPU machine, install your CUDA build of torch into .venv first: make keeps it,
+#   since nfwm needs only torch>=2.3.
 TORCH_PIN ?= torch==2.13.0
+TORCH_INDEX ?=
 PYTEST_ARGS ?=
 # `make reproduce SEEDS=10` runs the quick grid with the paper's 10 seeds (default: the preset's 3).
 SEEDS ?=
@@ -18,7 +24,7 @@ SEEDS ?=
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q "$(TORCH_PIN)"
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q "$(TORCH_PIN)" $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(PY) -m pip install -q -e ".[test]"
 	touch $@
 
