@@ -278,3 +278,43 @@ def test_presets_have_the_documented_tables_and_scales():
     assert C.resolve("paper", "catching", "arm", "neural_field").extra["eval_episodes"] == 100
     q = quick()
     assert q.data.seq_len == paper.data.seq_len and q.train.steps < paper.train.steps
+
+
+# ---------------------------------------------------------------------------
+# Fewer steps than the preset's curriculum.
+
+
+def test_fewer_steps_than_the_curriculum_scale_it_with_a_note():
+    notes: list[str] = []
+    cfg = C.resolve("quick", "prediction", "ballistic", "neural_field", overrides=["train.steps=4"], notes=notes)
+    # quick: 400 steps, warmup 20, horizon ramp 240
+    assert (cfg.train.steps, cfg.train.warmup_steps, cfg.train.horizon_ramp_steps) == (4, 20 * 4 // 400, 240 * 4 // 400)
+    assert len(notes) == 1 and "\n" not in notes[0]
+    assert "train.warmup_steps 20 -> 0" in notes[0] and "train.horizon_ramp_steps 240 -> 2" in notes[0]
+    # The scaled values are the config itself, as config.toml saves it.
+    saved = tomllib.loads(C.to_toml(cfg))["train"]
+    assert (saved["warmup_steps"], saved["horizon_ramp_steps"]) == (0, 2)
+    # Scaled by the steps of the layers the run selects (the VAE-LSTM's 600).
+    cfg = quick("train.steps=60", model="vae_lstm")
+    assert (cfg.train.warmup_steps, cfg.train.horizon_ramp_steps) == (3, 36)
+
+
+def test_steps_the_curriculum_still_fits_change_nothing():
+    notes: list[str] = []
+    cfg = C.resolve("quick", "prediction", "ballistic", "neural_field", overrides=["train.steps=300"], notes=notes)
+    assert (cfg.train.warmup_steps, cfg.train.horizon_ramp_steps) == (20, 240) and notes == []
+    assert quick("train.steps=1000").train.horizon_ramp_steps == 240
+
+
+def test_a_curriculum_length_the_user_sets_is_kept():
+    cfg = quick("train.steps=10", "train.warmup_steps=2")
+    assert (cfg.train.warmup_steps, cfg.train.horizon_ramp_steps) == (2, 240 * 10 // 400)
+    msg = one_line_error(quick, "train.warmup_steps=50", "train.steps=10")
+    assert msg.startswith("train.warmup_steps=50 is out of range") and "train.steps (10)" in msg
+
+
+def test_a_preset_with_more_warmup_than_steps_is_refused(tmp_path):
+    path = tmp_path / "p.toml"
+    path.write_text("[prediction.train]\nsteps = 5\nwarmup_steps = 10\n")
+    msg = one_line_error(C.resolve, path, "prediction", "ballistic", "neural_field")
+    assert msg.startswith("train.warmup_steps=10 is out of range")

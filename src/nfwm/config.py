@@ -301,7 +301,10 @@ def validate(cfg: RunConfig) -> RunConfig:
         raise NfwmError(f"train.lr={t.lr} is out of range: must be a finite number > 0")
     _check_min("train.warmup_steps", t.warmup_steps, 0)
     if t.warmup_steps > t.steps:
-        raise NfwmError(f"train.warmup_steps={t.warmup_steps} is out of range: must be <= train.steps ({t.steps})")
+        raise NfwmError(
+            f"train.warmup_steps={t.warmup_steps} is out of range: must be <= train.steps ({t.steps}); "
+            "lower train.warmup_steps or raise train.steps"
+        )
     if not (math.isfinite(t.grad_clip) and t.grad_clip >= 0):
         raise NfwmError(f"train.grad_clip={t.grad_clip} is out of range: must be a finite number >= 0 (0 = off)")
     _check_min("train.horizon_start", t.horizon_start)
@@ -359,6 +362,32 @@ def _check_named_table(table: dict, path: str, name: str, depth: int) -> None:
         _check_named_table(value, f"{path}.{key}", name, depth + 1)
 
 
+# The schedule lengths that an override of train.steps below them scales down with it.
+CURRICULUM = ("warmup_steps", "horizon_ramp_steps")
+
+
+def _fit_curriculum(train: dict, preset_steps: int, given: set[str], preset: str) -> str | None:
+    """Scale the warmup and the horizon ramp in `train` (the merged train table) by the factor by
+    which an override lowered train.steps, if the steps are now shorter than either of them; the
+    lengths the overrides set themselves are kept. Returns a one-line note of what was scaled."""
+    steps = train.get("steps", TrainConfig.steps)
+    scalable = [k for k in CURRICULUM if k not in given]
+    if "steps" not in given or not 0 < steps < preset_steps:
+        return None
+    if not any(train.get(k, getattr(TrainConfig, k)) > steps for k in scalable):
+        return None
+    changes = []
+    for key in scalable:
+        old = train.get(key, getattr(TrainConfig, key))
+        train[key] = old * steps // preset_steps
+        if train[key] != old:
+            changes.append(f"train.{key} {old} -> {train[key]}")
+    return (
+        f"train.steps={steps} is shorter than the curriculum of preset {preset}: scaled it by {steps}/{preset_steps} "
+        f"({', '.join(changes)}); set train.warmup_steps and train.horizon_ramp_steps to choose otherwise"
+    )
+
+
 def resolve(
     preset: str | Path | dict,
     experiment: str,
@@ -366,8 +395,12 @@ def resolve(
     model: str,
     seed: int = 0,
     overrides: typing.Sequence[str] = (),
+    notes: list[str] | None = None,
 ) -> RunConfig:
-    """The RunConfig of one run: defaults <- preset layers <- overrides (see the module docstring)."""
+    """The RunConfig of one run: defaults <- preset layers <- overrides (see the module docstring).
+
+    An override that lowers train.steps below the preset's warmup or horizon ramp scales both
+    down in proportion (`_fit_curriculum`); a note saying so is appended to `notes` if given."""
     if experiment not in EXPERIMENTS:
         raise NfwmError(f"unknown experiment {experiment!r} (allowed: {', '.join(EXPERIMENTS)})")
     for what, value in (("world", world), ("model", model)):
@@ -398,6 +431,8 @@ def resolve(
     for layer, where in layers:
         sections = {k: v for k, v in layer.items() if k in SECTIONS}
         merged = _merge(merged, _check_layer(sections, f"preset {name} {where}"))
+    preset_steps = merged.get("train", {}).get("steps", TrainConfig.steps)
+    given: set[str] = set()
     for text in overrides:
         layer = parse_override(text)
         root, value = next(iter(layer.items()))
@@ -409,6 +444,10 @@ def resolve(
                 f"arguments, not by overrides (overrides set data.*, train.*, model.kwargs.*, extra.*)"
             )
         merged = _merge(merged, _check_layer(layer, f"override {text!r}"))
+        given.update(layer.get("train", {}))
+    note = _fit_curriculum(merged.setdefault("train", {}), preset_steps, given, name)
+    if note and notes is not None:
+        notes.append(note)
 
     merged["model"] = {"name": model, **merged.get("model", {})}
     merged.update(experiment=experiment, world=world, seed=seed, preset=name)
