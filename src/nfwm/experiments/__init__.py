@@ -19,10 +19,21 @@ from pathlib import Path
 from ..runs import METRICS_FILE, run_dir_for
 
 EXPERIMENTS = {"prediction": "nfwm.experiments.prediction", "catching": "nfwm.experiments.catching"}
+WORLDS = {"prediction": ("ballistic", "puck"), "catching": ("arm",)}
+"""The worlds each experiment runs on."""
 DONE_FILE = METRICS_FILE
 """The file whose presence marks a run finished (`nfwm.runs.METRICS_FILE`)."""
 
-__all__ = ["DONE_FILE", "EXPERIMENTS", "check_buildable", "is_finished", "run_dir_for", "run_experiment"]
+__all__ = [
+    "DONE_FILE",
+    "EXPERIMENTS",
+    "WORLDS",
+    "check_buildable",
+    "check_pairing",
+    "is_finished",
+    "run_dir_for",
+    "run_experiment",
+]
 
 
 def is_finished(run_dir: str | Path) -> bool:
@@ -30,15 +41,30 @@ def is_finished(run_dir: str | Path) -> bool:
     return (Path(run_dir) / DONE_FILE).exists()
 
 
+def check_pairing(experiment: str, world: str) -> None:
+    """A one-line NfwmError if `world` is a world that `experiment` does not run on, saying which it does."""
+    from ..io import NfwmError
+
+    if world in WORLDS[experiment]:
+        return
+    takes = "; ".join(f"{e} takes {' or '.join(ws)}" for e, ws in WORLDS.items())
+    others = [e for e, ws in WORLDS.items() if world in ws]
+    fix = f"use --world {' or '.join(WORLDS[experiment])}" + (f", or --experiment {others[0]}" if others else "")
+    raise NfwmError(f"the {experiment} experiment does not run on the {world} world ({takes}): {fix}")
+
+
 def check_buildable(cfg) -> None:
-    """Build the run's world and model once, so a bad `data.world`, model name or `model.kwargs`
-    is a one-line NfwmError before anything is written (the config layer checks only types)."""
+    """Build the run's world and model once, so a world the experiment does not run on, a bad
+    `data.world`, model name or `model.kwargs` is a one-line NfwmError before anything is written
+    (the config layer checks only types)."""
     from ..io import NfwmError
     from ..models import MODELS, build_model
-    from ..worlds import make_world
+    from ..worlds import make_world, world_class
 
     if cfg.experiment not in EXPERIMENTS:
         raise NfwmError(f"unknown experiment {cfg.experiment!r}: choose one of {', '.join(EXPERIMENTS)}")
+    world_class(cfg.world)  # ParamError for an unknown world
+    check_pairing(cfg.experiment, cfg.world)
     world = make_world(cfg.world, **cfg.data.world)  # ParamError names the parameter
     allowed = set(MODELS) | ({"physics", "physics_predictor"} if cfg.experiment == "catching" else set())
     if cfg.model.name not in allowed:
