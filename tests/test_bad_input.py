@@ -29,6 +29,7 @@ import logging
 import math
 import shutil
 import string
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -1059,3 +1060,53 @@ def test_wrong_actions_to_the_arm_world_raise_value_error_naming_the_shape(relia
     ) as r:
         check()
         r.outcome = "ValueError naming the expected shape"
+
+
+# ---------------------------------------------------------------------------
+# The rough edges of a first session: each a one-line error naming the fix, nothing written.
+
+
+@pytest.mark.parametrize(
+    "flag, value", [("--fps", "0"), ("--episodes", "0"), ("--steps", "-3"), ("--scale", "0"), ("--fps", "-1")]
+)
+def test_preview_out_of_range_numbers_are_one_line_errors(capsys, tmp_path, flag, value):
+    out = tmp_path / "out" / "ballistic.gif"
+    msg = cli_error(capsys, ["preview", "ballistic", "--out", str(out), flag, value], tmp_path / "out")
+    assert msg.startswith(f"{flag} {value} is out of range") and "give an integer >=" in msg
+
+
+@pytest.mark.parametrize(
+    "experiment, world, fix",
+    [
+        ("catching", "ballistic", "use --world arm, or --experiment prediction"),
+        ("catching", "puck", "use --world arm, or --experiment prediction"),
+        ("prediction", "arm", "use --world ballistic or puck, or --experiment catching"),
+    ],
+)
+def test_a_world_the_experiment_does_not_run_on_names_the_pairing(capsys, tmp_path, experiment, world, fix):
+    runs = tmp_path / "runs"
+    msg = cli_error(capsys, train_argv(runs, experiment=experiment, world=world), runs)
+    assert f"the {experiment} experiment does not run on the {world} world" in msg
+    assert "prediction takes ballistic or puck; catching takes arm" in msg and msg.endswith(fix)
+    assert "world parameter" not in msg
+
+
+def test_device_cuda_without_cuda_is_refused_before_anything_is_written(capsys, tmp_path, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    runs = tmp_path / "runs"
+    msg = cli_error(capsys, [*train_argv(runs), "--device", "cuda"], runs)
+    assert "no CUDA device" in msg and "auto or cpu" in msg
+    assert not runs.exists()
+
+
+def test_mp4_without_the_ffmpeg_backend_names_the_package(capsys, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # `import imageio_ffmpeg` raises ImportError
+    out = tmp_path / "out"
+    msg = cli_error(capsys, ["preview", "ballistic", "--out", str(out / "b.mp4"), "--steps", "3"], out)
+    assert "pip install imageio-ffmpeg" in msg and "or write a .gif" in msg and "(None)" not in msg
+    from nfwm import viz
+    from nfwm.io import NfwmError
+
+    with pytest.raises(NfwmError, match="pip install imageio-ffmpeg"):
+        viz.write_animation(out / "c.mp4", [np.zeros((4, 4, 3), np.uint8)])
+    assert not out.exists()

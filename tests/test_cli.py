@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from cli_argv import train_args
@@ -182,3 +183,132 @@ def test_report_on_empty_runs_dir_names_the_gaps(tmp_path, capsys):
         assert "MISSING" in macros and "\\textbf{??}" in macros
     else:
         assert code == 2 and err.strip().startswith("nfwm: error:")
+
+
+# ---------------------------------------------------------------------------
+# A first session: --version, a quick --help, labelled previews, small step counts, make.
+
+
+def test_version_prints_the_package_version():
+    from nfwm import __version__
+
+    code, out, err = nfwm("--version")
+    assert code == 0 and out.strip() == f"nfwm {__version__}"
+
+
+def test_the_parser_imports_neither_torch_nor_scipy():
+    code = "import sys, nfwm.cli; nfwm.cli.build_parser(); print('torch' in sys.modules, 'scipy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "False"]
+    probe = (
+        "import sys, runpy; sys.argv = ['nfwm', *sys.argv[1:]]\n"
+        "try:\n    runpy.run_module('nfwm', run_name='__main__')\n"
+        "except SystemExit as exc:\n    print(exc.code, 'torch' in sys.modules, 'scipy' in sys.modules)"
+    )
+    for args in (["--help"], ["train", "--help"], ["report", "--help"], ["--version"]):
+        out = subprocess.run([sys.executable, "-c", probe, *args], capture_output=True, text=True).stdout
+        assert out.split()[-3:] == ["0", "False", "False"], (args, out)
+
+
+def test_the_light_argument_module_agrees_with_the_heavy_ones():
+    from nfwm import animate, cli_args
+    from nfwm.analysis import experiments
+    from nfwm.experiments import WORLDS
+    from nfwm.worlds import WORLD_NAMES
+
+    assert cli_args.WORLD_NAMES == WORLD_NAMES and set(WORLD_NAMES) == {w for ws in WORLDS.values() for w in ws}
+    assert cli_args.PRETRAINED == animate.PRETRAINED and cli_args.N_BOOT == experiments.N_BOOT
+
+
+def test_help_lists_every_command():
+    code, out, _ = nfwm("--help")
+    assert code == 0
+    for command in ("preview", "models", "train", "report", "reproduce", "animate"):
+        assert command in out
+
+
+def test_tensorboard_and_device_are_forwarded_as_overrides(tmp_path, monkeypatch):
+    import nfwm.config
+    from nfwm.io import NfwmError
+
+    seen = {}
+
+    def resolve(preset, experiment, world, model, seed, overrides, notes=None):
+        seen["overrides"] = list(overrides)
+        raise NfwmError("stop")
+
+    monkeypatch.setattr(nfwm.config, "resolve", resolve)
+    assert main(["train", "--runs", str(tmp_path / "runs"), "--tensorboard", "--device", "cpu"]) == 2
+    assert seen["overrides"][-2:] == ["train.device=cpu", "train.tensorboard=true"]
+    main(["train", "--runs", str(tmp_path / "runs")])
+    assert seen["overrides"] == []
+
+
+def test_preview_frames_are_labelled():
+    from nfwm import viz
+
+    img = np.zeros((20, 120, 3), np.uint8)
+    labelled = viz.label(img, "ballistic  episode 0  step 3")
+    assert labelled.shape == (20 + viz.LABEL_HEIGHT, 120, 3)
+    strip = labelled[: viz.LABEL_HEIGHT]
+    assert (strip > 200).any(), "the text is drawn in light pixels"
+    assert (labelled[viz.LABEL_HEIGHT :] == img).all()
+    assert not (viz.label(img, "")[: viz.LABEL_HEIGHT] > 200).any()
+
+
+def test_preview_gif_has_a_label_row_per_episode(tmp_path):
+    import imageio.v3 as iio
+
+    from nfwm import viz
+
+    out = tmp_path / "ballistic.gif"
+    assert main(["preview", "ballistic", "--out", str(out), "--episodes", "2", "--steps", "3", "--scale", "2"]) == 0
+    frames = iio.imread(out)
+    # Each episode's row: a label strip, then 32 x 2 pixels of frame and masks; rows 2 pixels apart.
+    assert frames.shape[1] == 2 * (viz.LABEL_HEIGHT + 64) + 2
+    assert (frames[0, : viz.LABEL_HEIGHT] > 200).any()
+
+
+def test_one_kind_of_object_has_one_colour_in_every_world():
+    from nfwm import viz
+    from nfwm.worlds import make_world
+
+    colours = {}
+    for name in ("ballistic", "puck", "arm"):
+        world = make_world(name)
+        k = len(world.object_names)
+        for i, kind in enumerate(world.object_names):
+            masks = np.zeros((k, 4, 4), bool)
+            masks[i, 1, 1] = True
+            colours.setdefault(kind, set()).add(tuple(viz.mask_image(masks, world.object_names)[1, 1]))
+    assert set(colours) == {"ball", "puck", "arm"}
+    assert all(len(c) == 1 for c in colours.values()), colours  # the ball of ballistic and of arm alike
+    assert len({next(iter(c)) for c in colours.values()}) == 3
+
+
+def test_train_with_fewer_steps_than_the_curriculum_scales_it(tmp_path):
+    runs = tmp_path / "runs"
+    sets = ["train.steps=4", "data.n_train=8", "data.n_test=4", "data.seq_len=10", "train.batch_size=4"]
+    code, out, err = nfwm(*train_args(runs, world="ballistic", sets=sets), env=str(tmp_path / "cache"))
+    assert code == 0, err
+    notes = [line for line in err.splitlines() if line.startswith("nfwm: note:")]
+    assert len(notes) == 1 and "train.warmup_steps 20 -> 0" in notes[0], err
+    saved = (runs / "prediction" / "ballistic" / "neural_field" / "seed0" / "config.toml").read_text()
+    assert "warmup_steps = 0" in saved and "horizon_ramp_steps = 2" in saved
+
+
+def test_make_passes_the_torch_index_to_pip():
+    import shutil
+    from pathlib import Path
+
+    if shutil.which("make") is None:
+        pytest.skip("no make")
+    root = Path(__file__).resolve().parents[1]
+
+    def torch_line(*args):
+        out = subprocess.run(["make", "-n", "-B", "-C", str(root), "venv", *args], capture_output=True, text=True)
+        return [ln for ln in out.stdout.splitlines() if "pip install" in ln and "torch==" in ln][-1]
+
+    index = "https://download.pytorch.org/whl/cpu"
+    assert torch_line(f"TORCH_INDEX={index}").rstrip().endswith(f"--index-url {index}")
+    assert "--index-url" not in torch_line()

@@ -204,21 +204,10 @@ def animate_run(
 
 
 def add_arguments(parser) -> None:
-    """The arguments of `nfwm animate`."""
-    parser.add_argument("run_dir", nargs="?", default=None, help="a run directory (runs/<exp>/<world>/<model>/seed<k>)")
-    parser.add_argument(
-        "--pretrained", choices=PRETRAINED, default=None, help="use a shipped checkpoint instead of a run"
-    )
-    parser.add_argument("--out", required=True, help="output file, .gif or .mp4")
-    parser.add_argument("--sequence", type=int, default=0, help="which test sequence")
-    parser.add_argument(
-        "--source",
-        choices=("auto", "checkpoint", "rollouts"),
-        default="auto",
-        help="a run's checkpoint (regenerating the test sequence) or its stored rollouts.npz",
-    )
-    parser.add_argument("--fps", type=int, default=10)
-    parser.add_argument("--scale", type=int, default=0, help="pixel upscaling (0: automatic)")
+    """The arguments of `nfwm animate` (defined in nfwm.cli_args, which imports no torch)."""
+    from .cli_args import add_animate_arguments
+
+    add_animate_arguments(parser)
 
 
 def main(args) -> int:

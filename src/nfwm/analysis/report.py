@@ -337,14 +337,10 @@ def write_report(
 
 
 def add_arguments(parser) -> None:
-    """The arguments of `nfwm report`."""
-    parser.add_argument("runs_dir", help="root of the run directories (runs/<experiment>/<world>/<model>/seed<k>)")
-    parser.add_argument("--out", default=None, help="output directory (default: RUNS_DIR/report)")
-    parser.add_argument(
-        "--seeds", type=int, default=None, help="seeds 0..N-1 are expected in every group (default: every seed found)"
-    )
-    parser.add_argument("--no-figures", action="store_true", help="write the numbers only")
-    parser.add_argument("--n-boot", type=int, default=N_BOOT, help="bootstrap resamples for the CIs")
+    """The arguments of `nfwm report` (defined in nfwm.cli_args, which imports no SciPy)."""
+    from ..cli_args import add_report_arguments
+
+    add_report_arguments(parser)
 
 
 def main(args) -> int:

@@ -12,7 +12,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import EXPERIMENTS, load_preset, parse_override, resolve
+from ..config import load_preset, parse_override, resolve
 from ..experiments import check_buildable, is_finished
 from ..io import NfwmError
 from .grid import _NAME, _describe, grid
@@ -228,79 +228,10 @@ def _finish(ctx: _Context, n_runs: int, statuses: dict, stopped: int, t0: float,
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of `nfwm reproduce`."""
-    parser.add_argument("--preset", required=True, help="quick, paper, or the path of a preset .toml")
-    parser.add_argument("--runs", default="runs", help="the runs directory (default: runs)")
-    parser.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default: the preset's sweep.seeds)")
-    parser.add_argument(
-        "--experiment",
-        action="append",
-        dest="experiments",
-        choices=EXPERIMENTS,
-        default=None,
-        help="only this experiment (repeatable; default: the preset's sweep.experiments)",
-    )
-    parser.add_argument(
-        "--executor",
-        choices=("local", "slurm"),
-        default="local",
-        help="train here (local) or as a Slurm job array (slurm); default: local",
-    )
-    parser.add_argument(
-        "--jobs",
-        type=int,
-        default=None,
-        help="local: trainings at a time, sharing the cores (default 1); "
-        "slurm: at most this many jobs at once (default: no limit)",
-    )
-    parser.add_argument(
-        "--set",
-        action="append",
-        dest="overrides",
-        default=[],
-        metavar="KEY=VALUE",
-        help="a config override for every run, e.g. train.steps=100 (repeatable)",
-    )
-    parser.add_argument(
-        "--device", choices=("auto", "cpu", "cuda"), default=None, help="where each run trains (default: the preset's)"
-    )
-    parser.add_argument(
-        "--train-cmd",
-        default=None,
-        metavar="CMD",
-        help="the command that trains one run (default: this Python's `-m nfwm train`), "
-        "e.g. 'apptainer exec nfwm.sif nfwm train'",
-    )
-    parser.add_argument("--no-report", action="store_true", help="do not write the report at the end")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    g = parser.add_argument_group("slurm (with --executor slurm)")
-    g.add_argument("--partition", default=None, help="Slurm partition (default: the cluster's)")
-    g.add_argument(
-        "--time-min",
-        type=int,
-        default=None,
-        help="time limit per job in minutes (default 240); a longer run is checkpointed and requeued",
-    )
-    g.add_argument("--gpus", type=int, default=None, help="GPUs per job (default 0)")
-    g.add_argument("--cpus", type=int, default=None, help="CPUs per job, also its torch threads (default 1)")
-    g.add_argument("--mem-gb", type=float, default=None, help="memory per job in GB (default: the cluster's)")
-    g.add_argument(
-        "--sbatch",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="a further sbatch option, e.g. account=lab or qos=high (repeatable)",
-    )
-    g.add_argument(
-        "--setup",
-        action="append",
-        default=[],
-        metavar="CMD",
-        help="a shell line each job runs first, e.g. 'module load cuda' (repeatable)",
-    )
-    g.add_argument(
-        "--max-timeouts", type=int, default=None, help="requeues of a job that reaches its time limit (default 10)"
-    )
+    """The options of `nfwm reproduce` (defined in nfwm.cli_args, with the other commands' arguments)."""
+    from ..cli_args import add_reproduce_arguments
+
+    add_reproduce_arguments(parser)
 
 
 _SLURM_FLAGS = {
