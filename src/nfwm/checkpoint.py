@@ -169,8 +169,8 @@ def find(path: str | Path) -> Path:
     )
 
 
-def build(payload: dict) -> torch.nn.Module:
-    """The model of a checkpoint payload with its weights loaded (on the CPU, in training mode).
+def build(payload: dict, device: str | torch.device = "cpu") -> torch.nn.Module:
+    """The model of a checkpoint payload, its weights loaded, in eval mode on `device`.
 
     A world model is built with nfwm.models.build_model(name, frame_shape, motor_dim, **hparams);
     hparams holding frame_shape or motor_dim themselves take precedence over the stored ones.
@@ -194,7 +194,12 @@ def build(payload: dict) -> torch.nn.Module:
         motor_dim = kwargs.pop("motor_dim", payload["motor_dim"])
         model = models.build_model(name, frame_shape, motor_dim, **kwargs)
     model.load_state_dict(state)
-    return model
+    try:
+        model = model.to(device)
+    except (RuntimeError, AssertionError, ValueError) as exc:
+        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise NfwmError(f"cannot put the model on device {device!r} ({why}): pass device='cpu'") from None
+    return model.eval()
 
 
 def load_model(path: str | Path, device: str | torch.device = "cpu", advice: str = LOAD_ADVICE) -> torch.nn.Module:
@@ -209,13 +214,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu", advice: str
             f"these are its weights so far",
             stacklevel=2,
         )
-    model = build(payload)
-    try:
-        model = model.to(device)
-    except (RuntimeError, AssertionError, ValueError) as exc:
-        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise NfwmError(f"cannot put the model on device {device!r} ({why}): pass device='cpu'") from None
-    return model.eval()
+    return build(payload, device)
 
 
 def load_config(path: str | Path):
