@@ -204,6 +204,68 @@ def test_bootstrap_small_n():
     assert math.isnan(stats.bootstrap_ci([], np.median, n_boot=100)["low"])
 
 
+def hand_written_bootstrap_ci(x, stat=np.median, n_boot=10_000, seed=0, level=0.95) -> dict:
+    """The percentile bootstrap loop that bootstrap_ci replaced, kept as its reference."""
+    stratified = isinstance(x, (list, tuple)) and len(x) and np.ndim(x[0]) > 0
+    groups = [stats.as_array(g) for g in x] if stratified else [stats.as_array(x)]
+    rng = np.random.default_rng(seed)
+    idx = [rng.integers(0, g.size, size=(n_boot, g.size)) for g in groups]  # each (n_boot, n_g)
+    boot = np.array([stat(*(g[i[k]] for g, i in zip(groups, idx))) for k in range(n_boot)], dtype=np.float64)
+    alpha = 100.0 * (1.0 - level) / 2.0
+    low, high = np.percentile(boot, [alpha, 100.0 - alpha])
+    return {"estimate": stat(*groups), "low": low, "high": high}
+
+
+RATES = np.random.default_rng(3).uniform(0.2, 1.0, (3, 10))  # three models' catch rates over 10 seeds
+
+
+@pytest.mark.parametrize(
+    "x, stat",
+    [
+        (RATES[0], np.median),
+        (RATES[0, :3], np.median),  # the quick preset's 3 seeds
+        (RATES[0], stats.iqm),
+        ([RATES[0], RATES[2]], stats.transfer_efficiency),
+        ([RATES[0], RATES[1]], stats.probability_of_improvement),
+        ([RATES[0], RATES[1]], lambda a, b: float(np.median(a) - np.median(b))),  # not vectorised
+        ([RATES[0], RATES[2, :1]], stats.transfer_efficiency),  # a group of one stays fixed
+    ],
+)
+def test_scipy_bootstrap_agrees_with_the_hand_written_loop(x, stat):
+    old, new = hand_written_bootstrap_ci(x, stat, n_boot=2000, seed=4), stats.bootstrap_ci(x, stat, n_boot=2000, seed=4)
+    assert new["estimate"] == pytest.approx(old["estimate"])
+    # Within bootstrap error: a tenth of the interval's width (in fact scipy draws the same resamples).
+    tol = 0.1 * (old["high"] - old["low"])
+    assert abs(new["low"] - old["low"]) <= tol and abs(new["high"] - old["high"]) <= tol
+    assert new == stats.bootstrap_ci(x, stat, n_boot=2000, seed=4)  # deterministic for a seed
+
+
+def test_vectorised_statistics_match_their_one_sample_form():
+    a, b = RATES[0], RATES[1]
+    rows_a, rows_b = np.stack([a, a[::-1], b]), np.stack([b, a, b[:5].repeat(2)])  # (3, 10) each
+    for f in (stats.probability_of_improvement, stats.transfer_efficiency):
+        assert f(rows_a, rows_b, axis=-1) == pytest.approx([f(x, y) for x, y in zip(rows_a, rows_b)])
+    assert stats.iqm(rows_a, axis=-1) == pytest.approx([stats.iqm(x) for x in rows_a])
+    assert np.isnan(stats.transfer_efficiency(rows_a, np.zeros((3, 4)), axis=-1)).all()
+
+
+def test_performance_profile_counts_runs_above_each_tau():
+    x = [0.2, 0.5, 0.5, 0.9, float("nan")]
+    p = stats.performance_profile(x, taus=[0.0, 0.5, 0.95], n_boot=2000, seed=1)
+    assert p["n"] == 4 and p["tau"] == [0.0, 0.5, 0.95]
+    assert p["profile"] == [1.0, 0.25, 0.0]  # strictly above tau, as rliable counts
+    assert all(0 <= lo <= v <= hi <= 1 for lo, v, hi in zip(p["low"], p["profile"], p["high"]))
+    assert p["low"][1] < 0.25 < p["high"][1] and p["low"][0] == p["high"][0] == 1.0
+    assert p == stats.performance_profile(x, taus=[0.0, 0.5, 0.95], n_boot=2000, seed=1)
+    # The band is the percentile bootstrap of the fraction above tau, tau by tau.
+    frac = lambda g: float(np.mean(g > 0.5))  # noqa: E731
+    ci = hand_written_bootstrap_ci(np.array(x[:4]), frac, n_boot=2000, seed=1)
+    assert (p["low"][1], p["high"][1]) == pytest.approx((ci["low"], ci["high"]), abs=0.05)
+    one = stats.performance_profile([0.7], taus=[0.5, 0.8], n_boot=100)
+    assert one["profile"] == one["low"] == one["high"] == [1.0, 0.0]
+    assert all(math.isnan(v) for v in stats.performance_profile([], taus=[0.5])["profile"])
+
+
 def test_probability_of_improvement():
     assert stats.probability_of_improvement([5, 6, 7], [1, 2]) == 1.0
     assert stats.probability_of_improvement([1, 2], [5, 6, 7]) == 0.0
@@ -212,6 +274,8 @@ def test_probability_of_improvement():
     a, b = rng.integers(0, 5, 8).astype(float), rng.integers(0, 5, 6).astype(float)  # with ties
     assert stats.probability_of_improvement(a, b) == pytest.approx(stats.mann_whitney(a, b)["U"] / 48)
     assert math.isnan(stats.probability_of_improvement([], [1.0]))
+    # rliable's definition: P(a > b) + 1/2 P(a = b) over independent draws of a and b
+    assert stats.probability_of_improvement([1, 2], [2, 3]) == pytest.approx(0.25 * (0 + 0 + 0.5 + 0))
 
 
 def test_describe_and_scipy_version():

@@ -7,10 +7,13 @@ The paper's tests (SciPy defaults, so that the paper's p-values come out to the 
     summary                     median, IQR (25th / 75th percentile), mean, std
     transfer_efficiency         median catch rate / median physics catch rate
 
-Beyond the paper (the rliable recommendations for few-seed comparisons):
+Beyond the paper (the rliable recommendations for few-seed comparisons, rliable's definitions
+computed with scipy and numpy):
     iqm                         interquartile mean
-    bootstrap_ci                percentile bootstrap CI, stratified over groups of seeds
-    probability_of_improvement  P(a > b) = U / (n1 n2)
+    bootstrap_ci                percentile bootstrap CI (scipy.stats.bootstrap), stratified over
+                                groups of seeds
+    probability_of_improvement  P(a > b) + 1/2 P(a = b) = U / (n1 n2)
+    performance_profile         fraction of runs scoring above each tau, with a bootstrap band
 
 Every function takes any array-like of numbers (a list, numpy, torch on the CPU)
 and survives n = 0, 1, 2, 3 (the quick preset runs 3 seeds): where a test or a
@@ -20,6 +23,7 @@ lists each call and the paper's numbers it reproduces.
 
 from __future__ import annotations
 
+import inspect
 import warnings
 from collections.abc import Callable
 
@@ -130,12 +134,17 @@ def summary(x) -> dict:
     }
 
 
-def transfer_efficiency(model_rates, physics_rates) -> float:
+def transfer_efficiency(model_rates, physics_rates, axis: int | None = None) -> float:
     """Median catch rate of a world model's policies over the median of the physics baseline's.
 
     0.815 / 0.890 = 91.6% (the paper's neural field), 0.460 / 0.890 = 51.7% (its
-    VAE-LSTM). NaN when either group is empty or the physics median is 0.
+    VAE-LSTM). NaN when either group is empty or the physics median is 0. With `axis`, the
+    ratio of every row of two arrays of rows (how scipy.stats.bootstrap calls it, vectorised).
     """
+    if axis is not None:
+        m, p = np.median(model_rates, axis=axis), np.median(physics_rates, axis=axis)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(p != 0, m / np.where(p != 0, p, 1.0), NAN)
     m, p = as_array(model_rates), as_array(physics_rates)
     if m.size == 0 or p.size == 0:
         return NAN
@@ -143,19 +152,84 @@ def transfer_efficiency(model_rates, physics_rates) -> float:
     return float(np.median(m)) / denom if denom != 0 else NAN
 
 
-def iqm(x) -> float:
+def iqm(x, axis: int | None = None) -> float:
     """Interquartile mean: the mean of the middle 50% (scipy.stats.trim_mean(x, 0.25), as in rliable).
 
-    For n < 4 nothing is trimmed and it is the plain mean. n = 0 gives NaN.
+    For n < 4 nothing is trimmed and it is the plain mean. n = 0 gives NaN. With `axis`, one
+    value per row (how scipy.stats.bootstrap calls it, vectorised).
     """
+    if axis is not None:
+        return scipy.stats.trim_mean(np.asarray(x, dtype=np.float64), 0.25, axis=axis)
     x = as_array(x)
     return float(scipy.stats.trim_mean(x, 0.25)) if x.size else NAN
+
+
+def _vectorised(stat: Callable) -> bool:
+    """Whether stat takes `axis` (numpy's reductions, the functions here): scipy then calls it once."""
+    try:
+        return "axis" in inspect.signature(stat).parameters
+    except (TypeError, ValueError):  # a callable without a signature
+        return False
+
+
+def bootstrap_distribution(groups: list[np.ndarray], stat: Callable, n_boot: int, seed: int) -> np.ndarray:
+    """stat of n_boot resamples, each group resampled with replacement within itself at its own size:
+    shape (n_boot,) or, for a stat returning k values, (k, n_boot).
+
+    scipy.stats.bootstrap draws the indices: with rng = default_rng(seed), an (n_boot, n) array per
+    group in order, so the same seed gives the same resamples whatever stat is. A group of one value
+    resamples to itself: it stays fixed (scipy needs two values to resample). `stat` is called once on
+    arrays of resamples (rows on the last axis) if it takes `axis`, else once per resample.
+    """
+    free = [i for i, g in enumerate(groups) if g.size > 1]
+    if not free:
+        value = np.asarray(stat(*groups), dtype=np.float64)
+        return np.repeat(value[..., None], n_boot, axis=-1)
+    vectorised = _vectorised(stat)
+
+    def with_fixed(resampled: tuple) -> list:
+        out = list(groups)
+        for i, r in zip(free, resampled):
+            out[i] = r
+        return out
+
+    if vectorised:
+
+        def statistic(*resampled, axis=-1):
+            batch = resampled[0].shape[:-1]
+            full = [g if i in free else np.broadcast_to(g, (*batch, 1)) for i, g in enumerate(with_fixed(resampled))]
+            return stat(*full, axis=axis)
+    else:
+
+        def statistic(*resampled):
+            return stat(*with_fixed(resampled))
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a degenerate distribution gives NaN below, not a warning
+        res = scipy.stats.bootstrap(
+            [groups[i] for i in free],
+            statistic,
+            n_resamples=n_boot,
+            vectorized=vectorised,
+            paired=False,
+            method="percentile",
+            rng=np.random.default_rng(seed),
+        )
+    return np.asarray(res.bootstrap_distribution, dtype=np.float64)
+
+
+def percentile_interval(boot: np.ndarray, level: float) -> tuple:
+    """The (1 - level)/2 and (1 + level)/2 percentiles (numpy's linear rule, as scipy's "percentile"
+    method) of a bootstrap distribution along its last axis."""
+    alpha = 100.0 * (1.0 - level) / 2.0
+    return tuple(np.percentile(boot, [alpha, 100.0 - alpha], axis=-1))
 
 
 def bootstrap_ci(
     x, stat: Callable[..., float] = np.median, n_boot: int = 10_000, seed: int = 0, level: float = 0.95
 ) -> dict:
-    """Percentile bootstrap confidence interval of `stat`, deterministic for a given seed.
+    """Percentile bootstrap confidence interval of `stat` (scipy.stats.bootstrap, method="percentile"),
+    deterministic for a given seed.
 
     x: one array of per-seed values, then stat(resample) is computed n_boot times;
     or a list of arrays (groups, e.g. a world model's seeds and the physics
@@ -164,6 +238,8 @@ def bootstrap_ci(
     the resampled groups as separate arguments. For example the CI of the transfer
     efficiency is bootstrap_ci([nf_rates, physics_rates], transfer_efficiency);
     for rliable's pooled IQM over tasks, pass stat=lambda *g: iqm(np.concatenate(g)).
+    A stat that takes `axis` (np.median, transfer_efficiency, probability_of_improvement)
+    is computed for all resamples at once.
 
     Returns {"estimate": stat of the data, "low", "high", "level", "n_boot", "seed"},
     low and high being the (1 - level)/2 and (1 + level)/2 percentiles of the
@@ -176,27 +252,56 @@ def bootstrap_ci(
     if any(g.size == 0 for g in groups):
         return out
     out["estimate"] = finite_or_nan(stat(*groups))
-    rng = np.random.default_rng(seed)
-    # Index draws first, per group in order: the same seed gives the same resamples whatever stat is.
-    idx = [rng.integers(0, g.size, size=(n_boot, g.size)) for g in groups]  # each (n_boot, n_g)
-    boot = np.array([stat(*(g[i[k]] for g, i in zip(groups, idx))) for k in range(n_boot)], dtype=np.float64)
+    boot = bootstrap_distribution(groups, stat, n_boot, seed)
     if np.isnan(boot).any():
         return out
-    alpha = 100.0 * (1.0 - level) / 2.0
-    out["low"], out["high"] = (float(v) for v in np.percentile(boot, [alpha, 100.0 - alpha]))
+    out["low"], out["high"] = (float(v) for v in percentile_interval(boot, level))
     return out
 
 
-def probability_of_improvement(a, b) -> float:
-    """P(a > b): the fraction of pairs (a_i, b_j) with a_i > b_j, ties counted 1/2; equals U / (n1 n2).
+def probability_of_improvement(a, b, axis: int | None = None) -> float:
+    """rliable's probability of improvement P(a > b) + 1/2 P(a = b): the fraction of pairs
+    (a_i, b_j) with a_i > b_j, ties counted 1/2; equals U / (n1 n2) of the Mann-Whitney test.
 
-    1.0 when every a beats every b, 0.5 for identical groups; NaN if a group is empty.
+    1.0 when every a beats every b, 0.5 for identical groups; NaN if a group is empty. With
+    `axis`, one value per row of two arrays of rows (how scipy.stats.bootstrap calls it, vectorised).
     """
+    if axis is not None:
+        a, b = np.moveaxis(np.asarray(a, float), axis, -1), np.moveaxis(np.asarray(b, float), axis, -1)
+        diff = a[..., :, None] - b[..., None, :]  # (..., n1, n2)
+        return ((diff > 0).mean(axis=(-2, -1)) + 0.5 * (diff == 0).mean(axis=(-2, -1)))[()]
     a, b = as_array(a), as_array(b)
     if a.size == 0 or b.size == 0:
         return NAN
     diff = a[:, None] - b[None, :]  # (n1, n2)
     return float(((diff > 0).sum() + 0.5 * (diff == 0).sum()) / diff.size)
+
+
+TAUS = np.linspace(0.0, 1.0, 101)
+"""The thresholds of a catch rate's performance profile."""
+
+
+def performance_profile(x, taus=TAUS, n_boot: int = 10_000, seed: int = 0, level: float = 0.95) -> dict:
+    """rliable's run-score performance profile: for each tau the fraction of runs whose score
+    exceeds tau, P(X > tau), with a percentile bootstrap band over the runs (resampled with
+    replacement, the seeds' stratified bootstrap for one task), deterministic for a seed.
+
+    Returns {"tau", "profile", "low", "high"} (lists, one value per tau) and "n", "level", "n_boot",
+    "seed". NaN scores are dropped (n counts the rest); with none left every list is NaN, with one
+    the band collapses to the profile.
+    """
+    x, taus = as_array(x), as_array(taus)
+    x = x[~np.isnan(x)]
+    out = {"tau": taus.tolist(), "n": int(x.size), "level": float(level), "n_boot": int(n_boot), "seed": int(seed)}
+    if x.size == 0:
+        return {**out, "profile": [NAN] * taus.size, "low": [NAN] * taus.size, "high": [NAN] * taus.size}
+
+    def above(g, axis=-1):  # (..., n) -> (n_tau, ...): the thresholds first, as scipy wants a vector statistic
+        return np.moveaxis((np.moveaxis(g, axis, -1)[..., None] > taus).mean(axis=-2), -1, 0)
+
+    boot = bootstrap_distribution([x], above, n_boot, seed)  # (n_tau, n_boot)
+    low, high = percentile_interval(boot, level)
+    return {**out, "profile": above(x).tolist(), "low": low.tolist(), "high": high.tolist()}
 
 
 def describe(x) -> dict:
