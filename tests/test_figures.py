@@ -54,6 +54,27 @@ def test_write_figures_writes_all_from_a_complete_runs_dir(runs, tmp_path):
     assert sorted(p.name for p in paths) == sorted(f"{n}.{e}" for n in figures.FIGURES for e in ("pdf", "png"))
 
 
+def test_performance_profile_draws_the_fraction_of_runs_above_each_tau(tmp_path, monkeypatch):
+    root = build_runs(tmp_path / "runs", skip=("catching/arm/vae_lstm",))
+    drawn = {}
+
+    def keep(fig, out_dir, name):
+        drawn[name] = fig
+        return []
+
+    monkeypatch.setattr(figures, "save", keep)
+    notes = []
+    figures.fig_performance_profile(root, tmp_path / "out", notes=notes, n_boot=200)
+    assert notes == ["performance_profile: drawn without VAE-LSTM (no finished runs with the files it needs)"]
+    ax = drawn["performance_profile"].axes[0]
+    lines = {line.get_label(): line.get_data() for line in ax.get_lines()}
+    assert set(lines) == {"neural field (n=3)", "physics baseline (n=3)"}
+    tau, frac = (np.asarray(v) for v in lines["neural field (n=3)"])  # catch rates 0.80, 0.85, 0.90
+    at = {t: frac[np.isclose(tau, t)].item() for t in (0.5, 0.82, 0.87, 0.95)}
+    assert at == {0.5: 1.0, 0.82: pytest.approx(2 / 3), 0.87: pytest.approx(1 / 3), 0.95: 0.0}
+    assert len(ax.collections) == 2  # a bootstrap band per model
+
+
 def test_loss_curve_of_a_latent_lstm_stage_is_its_held_out_pixel_mse(tmp_path):
     """The VAE-LSTM's LSTM stage trains on next latents: Fig. 5 draws that stage's held-out
     evaluations; a model whose last stage logs the pixel loss is drawn from it."""

@@ -12,6 +12,9 @@
                           negative, the ball's contour dotted
     horizon_error         MSE per blind step, median and IQR over seeds, per model, with the
                           trivial references (empty frame, last observed frame held)
+    performance_profile   Exp. 2: rliable's performance profile of the real catch rates, the
+                          fraction of runs whose catch rate exceeds tau, per model, with a
+                          percentile bootstrap 95% band over seeds
 
 `write_figures(runs_dir, out_dir)` writes every figure whose runs exist. A figure with no
 runs at all is skipped with a note; a figure with some of its models missing is drawn with
@@ -31,9 +34,10 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from ..io import NfwmError, atomic_write, read_jsonl
-from . import body_schema
+from . import body_schema, stats
+from .experiments import BOOT_SEED, N_BOOT
 from .macros import MOTOR_CHANNELS
-from .runs import LABELS, ROLLOUTS_FILE, lookup, npz_has, read_metrics, runs_of
+from .runs import LABELS, ROLLOUTS_FILE, lookup, npz_has, per_seed, read_metrics, runs_of
 
 COLOURS = {
     "neural_field": "#2ca02c",
@@ -446,6 +450,46 @@ def fig_horizon_error(runs_dir, out_dir, notes: list | None = None) -> list[Path
     return save(fig, out_dir, "horizon_error")
 
 
+# --------------------------------------------------------------------------- performance profile
+
+
+def fig_performance_profile(runs_dir, out_dir, notes: list | None = None, n_boot: int = N_BOOT) -> list[Path]:
+    """Exp. 2 as rliable's performance profile: per model, the fraction of its runs (seeds) whose
+    real catch rate exceeds tau, for tau in [0, 1], with the percentile bootstrap 95% band over
+    seeds (stats.performance_profile, n_boot resamples, the report's seed)."""
+    by = runs_of(runs_dir, "catching", "arm", tuple(COLOURS))
+    rates = {
+        m: list(per_seed({s: read_metrics(d) for s, d in dirs.items()}, "catch_rate").values())
+        for m, dirs in by.items()
+    }
+    rates = {m: r for m, r in rates.items() if r}
+    if not rates:
+        raise MissingRuns("performance_profile: no finished catching run with a catch rate (metrics.json catch_rate)")
+    note_absent(notes, "performance_profile", PAPER_MODELS + ("physics",), rates)
+    fig = new_figure(4.2, 3.0, layout="constrained")
+    ax = fig.add_subplot(1, 1, 1)
+    for m, r in rates.items():
+        p = stats.performance_profile(r, n_boot=n_boot, seed=BOOT_SEED)
+        ls = ":" if m.startswith("physics") else "-"
+        ax.plot(
+            p["tau"],
+            p["profile"],
+            ls,
+            color=COLOURS[m],
+            drawstyle="steps-post",
+            lw=1.5,
+            label=f"{LABELS[m]} (n={p['n']})",
+        )
+        if p["n"] > 1:
+            ax.fill_between(p["tau"], p["low"], p["high"], color=COLOURS[m], alpha=0.15, lw=0, step="post")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel(r"catch rate threshold $\tau$")
+    ax.set_ylabel(r"fraction of runs with catch rate > $\tau$")
+    ax.legend(fontsize=6, loc="lower left", frameon=False)
+    return save(fig, out_dir, "performance_profile")
+
+
 # --------------------------------------------------------------------------- all
 
 
@@ -456,14 +500,18 @@ FIGURES = {
     "fig5_loss_curves": fig_loss_curves,
     "fig6_body_schema": fig_body_schema,
     "horizon_error": fig_horizon_error,
+    "performance_profile": fig_performance_profile,
 }
 
 
-def write_figures(runs_dir, out_dir, notes: list | None = None, body_schema_maps: dict | None = None) -> list[Path]:
+def write_figures(
+    runs_dir, out_dir, notes: list | None = None, body_schema_maps: dict | None = None, n_boot: int = N_BOOT
+) -> list[Path]:
     """Every figure whose runs exist, as PDF and PNG under out_dir; returns the files written.
 
     A figure without runs is skipped: its note goes to `notes` (if given) and to stderr.
-    body_schema_maps: the Fig. 6 maps when the caller computed them already.
+    body_schema_maps: the Fig. 6 maps when the caller computed them already. n_boot: the
+    resamples of the performance profile's bootstrap band.
     """
     notes = [] if notes is None else notes
     written = []
@@ -471,6 +519,7 @@ def write_figures(runs_dir, out_dir, notes: list | None = None, body_schema_maps
         start = len(notes)
         try:
             kwargs = {"maps": body_schema_maps} if name == "fig6_body_schema" and body_schema_maps is not None else {}
+            kwargs = {"n_boot": n_boot} if name == "performance_profile" else kwargs
             written += fn(runs_dir, out_dir, notes=notes, **kwargs)
         except MissingRuns as exc:
             notes.append(f"{name} skipped: {exc}")
