@@ -56,11 +56,13 @@ def pretrained_path(name: str) -> Path:
 
 
 def find_checkpoint(run_dir: Path) -> Path | None:
-    """The world model checkpoint of a run directory, if it has one."""
-    for p in (run_dir / "world_model" / "checkpoint.pt", run_dir / "checkpoint.pt"):
-        if p.is_file():
-            return p
-    return None
+    """The world model checkpoint of a run directory (`nfwm.checkpoint.find`), if it has one."""
+    from . import checkpoint
+
+    try:
+        return checkpoint.find(run_dir)
+    except NfwmError:
+        return None
 
 
 def test_sequence(cfg, index: int = 0):
