@@ -100,6 +100,13 @@ class TrainConfig:
     """Append a line to metrics.jsonl every this many steps."""
     eval_every: int = 0
     """Call the evaluation function every this many steps (0 = only at the end of each stage)."""
+    goal_extend_steps: int = 0
+    """A stage whose model sets it a goal on held-out validation data (`stage_goal`; the VAE-LSTM's
+    VAE: sharp reconstructions) and ends short of it trains this many steps more, the warmup and
+    schedule run again over them (0 = never: every stage runs train.steps)."""
+    goal_max_extensions: int = 3
+    """At most this many extensions of a stage; one still short of its goal after them is recorded
+    as such (its "goal" entries in metrics.json) with a warning."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where to train: "auto" takes CUDA when available."""
     threads: int = 0
@@ -317,6 +324,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check_min("train.checkpoint_every", t.checkpoint_every, 0)
     _check_min("train.log_every", t.log_every)
     _check_min("train.eval_every", t.eval_every, 0)
+    _check_min("train.goal_extend_steps", t.goal_extend_steps, 0)
+    _check_min("train.goal_max_extensions", t.goal_max_extensions, 0)
     _check_min("train.threads", t.threads, 0)
     return cfg
 
@@ -489,6 +498,9 @@ def config_hash(cfg: RunConfig) -> str:
                 d[section].pop(k, None)
     if d["train"].get("precision") == "float32":
         del d["train"]["precision"]  # the arithmetic before the key existed: those checkpoints still resume
+    if d["train"].get("goal_extend_steps") == 0:  # no goal extension, as before the keys existed
+        d["train"].pop("goal_extend_steps")
+        d["train"].pop("goal_max_extensions", None)
     text = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=True)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 

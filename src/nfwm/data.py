@@ -38,6 +38,10 @@ CHUNK = 256
 # uses (training seeds are small integers, a sweep never reaches these).
 TEST_SEED = 1_000_003
 EVAL_EPISODES_SEED = 2_000_003
+# Validation sets, on which training decides (a stage's goal): VALIDATION_SEED + the run's seed,
+# VALIDATION_SEQUENCES sequences, disjoint from both the training and the test sequences.
+VALIDATION_SEED = 3_000_003
+VALIDATION_SEQUENCES = 64
 
 
 def default_cache_dir() -> Path:
@@ -160,3 +164,9 @@ def dataset(
     world = make_world(world_name, **(world_params or {}))
     actions = "babbling" if world.action_dim else None
     return world, load_or_generate(world, n, steps, seed, actions, cache_dir)
+
+
+def validation_set(world_name: str, steps: int, seed: int, world_params: dict | None = None, cache_dir=None) -> Rollout:
+    """The run of seed `seed`'s validation sequences (VALIDATION_SEQUENCES of them): what its
+    training may decide on, never the test set."""
+    return dataset(world_name, VALIDATION_SEQUENCES, steps, VALIDATION_SEED + int(seed), world_params, cache_dir)[1]

@@ -31,10 +31,12 @@ carrying the exit status: 143 for SIGTERM/SIGUSR2 (rerun to resume: requeue-able
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import math
 import random
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -88,7 +90,12 @@ def derive_seed(seed: int, *tags: str) -> int:
 
 
 def lr_at(step: int, t: TrainConfig) -> float:
-    """Learning rate of the 0-based `step` of a stage: linear warmup, then constant or half cosine."""
+    """Learning rate of the 0-based `step` of a stage: linear warmup, then constant or half cosine.
+    A step past train.steps belongs to a goal extension, which runs the schedule again over
+    train.goal_extend_steps (a warm restart: the cosine has reached 0 at train.steps)."""
+    if step >= t.steps and t.goal_extend_steps > 0:
+        step = (step - t.steps) % t.goal_extend_steps
+        t = dataclasses.replace(t, steps=t.goal_extend_steps, warmup_steps=min(t.warmup_steps, t.goal_extend_steps))
     if step < t.warmup_steps:
         return t.lr * (step + 1) / t.warmup_steps
     if t.lr_schedule == "constant":
@@ -97,9 +104,15 @@ def lr_at(step: int, t: TrainConfig) -> float:
     return t.lr * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def global_step(stage_index: int, step: int, t: TrainConfig) -> int:
-    """Steps taken over all stages of a fit at `step` of stage `stage_index` (each stage runs t.steps)."""
-    return stage_index * t.steps + step
+def global_step(summary: dict, stages: list[str], stage_index: int, step: int) -> int:
+    """Steps taken over all stages of a fit at `step` of stage `stage_index`: the steps every earlier
+    stage took (train.steps each, more where a goal extended it), from the run's summary."""
+    return sum(summary["stages"][s]["steps"] for s in stages[:stage_index]) + step
+
+
+def stage_target(summary: dict, stage: str, t: TrainConfig) -> int:
+    """The steps `stage` runs to: train.steps, or more once its goal extended it."""
+    return summary["stages"].get(stage, {}).get("target_steps", t.steps)
 
 
 def horizon_at(step: int, cfg: RunConfig) -> int:
@@ -265,11 +278,17 @@ def fit(
     train_data,
     eval_fn: EvalFn | None = None,
     progress: bool = True,
+    validation=None,
 ) -> dict:
     """Train every stage of `model` (resuming from run_dir/checkpoint.pt); returns the final logs.
 
-    Returns {"stages": {stage: {"final_loss", "steps", "wall_s", "eval"}}, "wall_s", "resumed",
-    "complete": True, "eval": the last evaluation or None}.
+    validation: held-out frames (N, T, 1, H, W), or a Rollout, on which a stage's goal
+    (`model.stage_goal`) is checked at the end of its steps; a stage short of its goal trains
+    train.goal_extend_steps more, up to train.goal_max_extensions times. None: no goal is checked.
+
+    Returns {"stages": {stage: {"final_loss", "steps", "target_steps", "wall_s", "eval", "goal"}},
+    "wall_s", "resumed", "complete": True, "eval": the last evaluation or None}; "goal" lists every
+    check of the stage's goal ({"step", "measure", "value", "target", "met"}), empty without one.
     """
     cfg = from_dict(to_dict(cfg), source="the config passed to fit")  # types and ranges, for hand-built configs
     t = cfg.train
@@ -280,6 +299,8 @@ def fit(
     device = resolve_device(t.device)
     writer_class = summary_writer_class() if t.tensorboard else None  # a missing package fails here
     frames, motors = _training_arrays(train_data, cfg)
+    if validation is not None:
+        validation = getattr(validation, "frames", validation).to(device)  # (N, T, 1, H, W)
     stages = list(model.stages())
     if not stages or len(set(stages)) != len(stages) or not all(isinstance(s, str) for s in stages):
         raise NfwmError(f"model.stages() must be distinct stage names, got {stages!r}")
@@ -304,7 +325,7 @@ def fit(
             _seed_everything(cfg.seed)
             metrics_path.unlink(missing_ok=True)  # lines of a run killed before its first checkpoint
         save_config(cfg, run_dir / CONFIG)
-        board = _tensorboard(stack, writer_class, run_dir, state, t) if t.tensorboard else None
+        board = _tensorboard(stack, writer_class, run_dir, state, stages) if t.tensorboard else None
         frames = frames.to(device)  # (N, T, C, H, W)
         motors = None if motors is None else motors.to(device)  # (N, T, M)
         motor_dim = 0 if motors is None else motors.shape[-1]
@@ -320,13 +341,14 @@ def fit(
                 state,
                 guard,
                 eval_fn,
+                validation,
                 progress,
                 ckpt_path,
                 MetricsLog(metrics_path, board),
                 writer,
             )
             if guard.pending is not None:  # arrived after the last step: the checkpoint is complete
-                raise TrainingInterrupted(guard.pending, ckpt_path, stages[-1], t.steps)
+                raise TrainingInterrupted(guard.pending, ckpt_path, stages[-1], summary["stages"][stages[-1]]["steps"])
     return {**summary, "resumed": state is not None}
 
 
@@ -378,10 +400,12 @@ def _begin_stage(model, stage: str, si: int, n_sequences: int, cfg: RunConfig, s
     return params, opt, sampler, state["step"], _Accum(state["log_accum"]), state["stage_wall_s"]
 
 
-def _progress_bar(cfg: RunConfig, stage: str, si: int, n_stages: int, step: int, precision: str, progress: bool):
-    """The tqdm bar of stage `si` (0-based) of `n_stages`, starting at `step`; disabled without `progress`."""
+def _progress_bar(
+    cfg: RunConfig, stage: str, si: int, n_stages: int, step: int, target: int, precision: str, progress: bool
+):
+    """The tqdm bar of stage `si` (0-based) of `n_stages`, from `step` to `target`; disabled without `progress`."""
     return tqdm(
-        total=cfg.train.steps,
+        total=target,
         initial=step,
         desc=f"{cfg.model.name}/{stage} [{si + 1}/{n_stages}]" + (" bf16" if precision == "bfloat16" else ""),
         disable=not progress,
@@ -462,37 +486,62 @@ class MetricsLog:
             self.board.flush()
 
 
-def _tensorboard(stack: contextlib.ExitStack, writer_class, run_dir: Path, state: dict | None, t: TrainConfig):
+def _tensorboard(stack: contextlib.ExitStack, writer_class, run_dir: Path, state: dict | None, stages: list[str]):
     """The run's SummaryWriter, closed with the stack. purge_step hides the scalars that a killed run
     wrote after its checkpoint (they are written again) or, for a fresh run, every older one."""
-    purge = 0 if state is None else global_step(state["stage_index"], state["step"], t) + 1
+    purge = 0 if state is None else global_step(state["summary"], stages, state["stage_index"], state["step"]) + 1
     board = writer_class(log_dir=str(run_dir / TENSORBOARD), purge_step=purge)
     stack.callback(board.close)
     return board
 
 
-def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, progress, ckpt_path, log, writer) -> dict:
+def _goal_check(model, stage: str, step: int, validation, t: TrainConfig, target: int) -> tuple[dict | None, int]:
+    """At the end of a stage's steps: its goal on the validation frames (None: no goal or no
+    validation data) and the steps it now runs to (goal_extend_steps more if it fell short)."""
+    goal = None if validation is None else model.stage_goal(stage, validation)
+    if goal is None:
+        return None, target
+    goal = {"step": step, **{k: goal[k] for k in ("measure", "value", "target", "met")}}
+    if not goal["met"] and target < t.steps + t.goal_extend_steps * t.goal_max_extensions:
+        return goal, target + t.goal_extend_steps
+    if not goal["met"]:
+        print(
+            f"nfwm: warning: stage {stage!r} ended short of its goal after {step} steps: {goal['measure']} "
+            f"{goal['value']:.4g} > {goal['target']:.4g} (raise train.goal_max_extensions to train it on)",
+            file=sys.stderr,
+        )
+    return goal, target
+
+
+def _train(
+    model, cfg, stages, frames, motors, device, state, guard, eval_fn, validation, progress, ckpt_path, log, writer
+) -> dict:
     t, n_obs = cfg.train, cfg.data.n_observed
     summary = dict(state["summary"]) if state else {"stages": {}, "wall_s": 0.0, "complete": False, "eval": None}
     precision = summary["precision"] = run_precision(t.precision, device, summary if state else None, ckpt_path)
     wall = state["wall_s"] if state else 0.0
     first, saved_at = 0, None  # saved_at: (stage, step) of the checkpoint on disk
     if state is not None:
-        first = state["stage_index"] + (1 if state["step"] >= t.steps else 0)
+        done = state["step"] >= stage_target(summary, state["stage"], t)
+        first = state["stage_index"] + (1 if done else 0)
         saved_at = (state["stage"], state["step"])
     model.train()
     for si in range(first, len(stages)):
         stage, last_eval = stages[si], None
         params, opt, sampler, step, accum, stage_wall = _begin_stage(model, stage, si, len(frames), cfg, state)
+        resumed_here = state is not None and state["stage_index"] == si
+        target = stage_target(summary, stage, t) if resumed_here else t.steps
+        goals = list(summary["stages"][stage].get("goal", [])) if resumed_here and stage in summary["stages"] else []
+        offset = global_step(summary, stages, si, 0)
         ids = {id(p) for p in params}
         # Freeze what this stage does not train: no gradients are computed for it at all.
         flags = {p: p.requires_grad for p in model.parameters()}
         for p in model.parameters():
             p.requires_grad_(id(p) in ids)
-        bar = _progress_bar(cfg, stage, si, len(stages), step, precision, progress)
+        bar = _progress_bar(cfg, stage, si, len(stages), step, target, precision, progress)
         tic = time.perf_counter()
         try:
-            while step < t.steps:
+            while step < target:
                 lr = lr_at(step, t)
                 for group in opt.param_groups:
                     group["lr"] = lr
@@ -506,33 +555,42 @@ def _train(model, cfg, stages, frames, motors, device, state, guard, eval_fn, pr
                 step += 1
                 accum.add({"loss": loss_v, "grad_norm": norm_v, **_as_float_logs(logs, f"stage {stage!r}")})
 
-                eval_now = eval_fn is not None and ((t.eval_every > 0 and step % t.eval_every == 0) or step == t.steps)
-                if step % t.log_every == 0 or step == t.steps or eval_now:
+                end_of_block = step == target  # of train.steps, or of a goal extension
+                eval_now = eval_fn is not None and ((t.eval_every > 0 and step % t.eval_every == 0) or end_of_block)
+                if step % t.log_every == 0 or end_of_block or eval_now:
                     toc = time.perf_counter()
                     wall, stage_wall, tic = wall + toc - tic, stage_wall + toc - tic, toc
-                    record = _metrics_line(stage, si, step, global_step(si, step, t), accum.means(), lr, horizon, wall)
+                    record = _metrics_line(stage, si, step, offset + step, accum.means(), lr, horizon, wall)
                     accum = _Accum()
                     if eval_now:
                         last_eval = record["eval"] = _evaluate(eval_fn, model, device)
+                    if end_of_block:
+                        goal, target = _goal_check(model, stage, step, validation, t, target)
+                        if goal is not None:
+                            goals.append(goal)
+                            record["goal"] = goal
+                            bar.total = target
                     log.write(record)
                     bar.set_postfix(loss=f"{record['loss']:.3e}", h=horizon, refresh=False)
                     summary["stages"][stage] = {
                         "final_loss": record["loss"],
                         "steps": step,
+                        "target_steps": target,
                         "wall_s": stage_wall,
                         "eval": last_eval,
+                        "goal": goals,
                     }
                 bar.update(1)
 
                 if (
-                    step == t.steps
+                    end_of_block
                     or (t.checkpoint_every > 0 and step % t.checkpoint_every == 0)
                     or guard.pending is not None
                 ):
                     toc = time.perf_counter()
                     wall, stage_wall, tic = wall + toc - tic, stage_wall + toc - tic, toc
-                    complete = si == len(stages) - 1 and step == t.steps
-                    if step == t.steps:
+                    complete = si == len(stages) - 1 and step == target
+                    if step == target:
                         summary["stages"][stage]["wall_s"] = stage_wall
                         summary.update(wall_s=wall, complete=complete, eval=last_eval or summary["eval"])
                     writer.save(model, opt, sampler, accum, si, stage, step, complete, wall, stage_wall, summary)

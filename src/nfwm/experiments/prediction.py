@@ -3,7 +3,9 @@
 A world model observes the first `n_observed` (3) frames of each sequence and predicts
 the rest blind. One run = one world x one model x one seed:
 
-    train   `training.fit` on `data.n_train` sequences generated from the run's seed
+    train   `training.fit` on `data.n_train` sequences generated from the run's seed; a stage's
+            goal (the VAE's sharp reconstructions) is checked on the run's validation set
+            (`data.validation_set`, 64 sequences of their own seed)
     test    a fixed set of `data.n_test` sequences from `data.TEST_SEED`, a seed no
             training run uses, identical for every model and seed
     measure blind-step MSE (overall and per blind step: the error over the horizon), the
@@ -52,20 +54,9 @@ def predict(model, frames: torch.Tensor, motors, n_observed: int, device, batch:
     return torch.cat(out)
 
 
-@torch.no_grad()
 def reconstruction(model, frames: torch.Tensor, device, batch: int = EVAL_BATCH) -> dict:
-    """A VAE's held-out reconstruction: MSE of decode(encode(frame)) over every frame of frames
-    (N, T, 1, H, W), the empty frame's MSE on the same frames, and their ratio (the VAE is sharp
-    when the ratio is small; at 1 it draws nothing)."""
-    model.eval()
-    flat = frames.flatten(0, 1)  # (N T, 1, H, W)
-    sq = 0.0
-    for i in range(0, len(flat), batch * 8):
-        x = flat[i : i + batch * 8].to(device)
-        sq += float(((model.decode(model.encode(x)).float() - x) ** 2).sum())
-    model.train()
-    mse, empty = sq / flat.numel(), float((flat**2).mean())
-    return {"mse": mse, "empty_frame_mse": empty, "ratio": mse / empty if empty > 0 else float("nan")}
+    """A VAE's held-out reconstruction of frames (N, T, 1, H, W): `VAELSTM.reconstruction` on `device`."""
+    return model.to(device).reconstruction(frames, batch=batch * 8)
 
 
 def evaluate(preds: torch.Tensor, frames: torch.Tensor, n_observed: int) -> dict:
@@ -131,6 +122,7 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
         train,
         eval_fn=_probe_eval(test, cfg.data.n_observed, device),
         progress=progress,
+        validation=datasets.validation_set(cfg.world, cfg.data.seq_len, cfg.seed, cfg.data.world),
     )
     return _finish(cfg, run_dir, model, test, train_logs, t_data, time.perf_counter() - t1, device)
 

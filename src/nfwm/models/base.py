@@ -19,8 +19,11 @@ i.e. every frame the model has not seen. With T = 50 and n_observed = 3 that is 
 blind predictions.
 
 Training is done by one shared loop (`nfwm.training`); the model only says what
-to train: `stages()`, `stage_parameters(stage)` and `stage_loss(stage, ...)`.
-Single-stage models train the blind-step loss; the VAE-LSTM has two stages.
+to train: `stages()`, `stage_parameters(stage)` and `stage_loss(stage, ...)`, and
+optionally `stage_goal(stage, validation frames)`, a level the stage must reach before
+the next may start (the loop then trains it on until it does, up to a cap).
+Single-stage models train the blind-step loss; the VAE-LSTM has two stages, and its
+VAE's goal is sharp reconstructions.
 `hparams` holds the constructor arguments so a checkpoint can rebuild the model.
 """
 
@@ -106,6 +109,13 @@ class WorldModel(nn.Module):
         self._check_stage(stage)
         loss = blind_mse(self.rollout(frames, motors, n_observed), frames, n_observed)
         return loss, {"blind_mse": loss.item()}
+
+    def stage_goal(self, stage: str, frames: Tensor) -> dict | None:
+        """What `stage` must reach on held-out validation frames (N, T, 1, H, W) before the next
+        stage may start: {"measure": name, "value": float, "target": float, "met": bool}, or None
+        when the stage has none and simply runs train.steps (every stage of this base class)."""
+        self._check_stage(stage)
+        return None
 
     # ---- helpers -----------------------------------------------------------------------
     def _check_stage(self, stage: str) -> None:

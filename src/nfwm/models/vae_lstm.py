@@ -13,6 +13,12 @@ LSTM with the VAE frozen. The LSTM stage has two losses (`lstm_loss`):
     "pixel"   the blind rollout's frame MSE through the frozen decoder (the `vae_lstm_pixel`
               variant): the LSTM feeds back its own latents and is scored on the decoded frames.
 
+Stage "vae" has a goal (`stage_goal`): its reconstructions of held-out validation frames
+must be sharp, an MSE at most `sharp_ratio` (0.1) times the empty frame's on the same frames.
+A VAE that decodes the empty frame for every input (ratio 1) leaves the LSTM nothing to
+predict, and on a small ball it does so for hundreds of steps on some seeds; the training
+loop trains the stage on until it meets the goal (`train.goal_extend_steps`).
+
 Either way a rollout reads the encoder's mean latent of the true frame while the model
 observes (t < n_observed), then its own previous prediction, and decodes every predicted
 latent with the frozen decoder: a blind rollout never touches a frame.
@@ -102,6 +108,7 @@ class VAELSTM(WorldModel):
         beta: float = 1e-3,
         lstm_loss: str = "latent",
         vae_frames_per_sequence: int = 4,
+        sharp_ratio: float = 0.1,
     ):
         """
         frame_shape: (1, H, W) of the frames (H, W >= 8).
@@ -115,6 +122,8 @@ class VAELSTM(WorldModel):
         vae_frames_per_sequence: stage "vae" trains on this many frames drawn at random from each
             sequence (0: every frame). Frames of one sequence are nearly alike, so a few per
             sequence cost a fraction of the time for the same reconstruction.
+        sharp_ratio: the goal of stage "vae": held-out reconstruction MSE at most this times the
+            empty frame's (0: no goal, the stage runs train.steps).
         """
         super().__init__(frame_shape, motor_dim)
         for name, v in (("latent_dim", latent_dim), ("hidden_dim", hidden_dim)):
@@ -126,6 +135,8 @@ class VAELSTM(WorldModel):
             raise ValueError(f"lstm_loss must be one of {LSTM_LOSSES}, got {lstm_loss!r}")
         if not isinstance(vae_frames_per_sequence, int) or vae_frames_per_sequence < 0:
             raise ValueError(f"vae_frames_per_sequence must be an integer >= 0, got {vae_frames_per_sequence!r}")
+        if not 0 <= sharp_ratio < 1:
+            raise ValueError(f"sharp_ratio must be in [0, 1), got {sharp_ratio!r}")
         self.hparams = dict(
             frame_shape=self.frame_shape,
             motor_dim=motor_dim,
@@ -134,9 +145,10 @@ class VAELSTM(WorldModel):
             beta=beta,
             lstm_loss=lstm_loss,
             vae_frames_per_sequence=vae_frames_per_sequence,
+            sharp_ratio=sharp_ratio,
         )
         self.latent_dim, self.hidden_dim, self.beta, self.lstm_loss = latent_dim, hidden_dim, float(beta), lstm_loss
-        self.vae_frames_per_sequence = vae_frames_per_sequence
+        self.vae_frames_per_sequence, self.sharp_ratio = vae_frames_per_sequence, float(sharp_ratio)
         self.encoder = Encoder(self.frame_shape, latent_dim)
         self.decoder = Decoder(self.encoder, latent_dim)
         self.lstm = nn.LSTMCell(latent_dim + motor_dim, hidden_dim)
@@ -153,6 +165,22 @@ class VAELSTM(WorldModel):
     def decode(self, z: Tensor) -> Tensor:
         """Frames (N, 1, H, W) from latents (N, Z)."""
         return self.decoder(z)
+
+    @torch.no_grad()
+    def reconstruction(self, frames: Tensor, batch: int = 512) -> dict:
+        """Held-out reconstruction of frames (N, T, 1, H, W): the MSE of decode(encode(frame)) over
+        every frame, the empty frame's MSE on the same frames, and their ratio (small: sharp; 1: the
+        VAE draws nothing). Runs in eval mode, in the weights' precision, and restores the mode."""
+        was_training = self.training
+        self.eval()
+        flat = frames.flatten(0, 1)  # (N T, 1, H, W)
+        device, sq = next(self.parameters()).device, 0.0
+        for i in range(0, len(flat), batch):
+            x = flat[i : i + batch].to(device)
+            sq += float(((self.decode(self.encode(x)).float() - x) ** 2).sum())
+        self.train(was_training)
+        mse, empty = sq / flat.numel(), float((flat**2).mean())
+        return {"mse": mse, "empty_frame_mse": empty, "ratio": mse / empty if empty > 0 else float("nan")}
 
     def vae_loss(self, frames: Tensor) -> tuple[Tensor, dict]:
         """Per-frame reconstruction MSE + beta * KL / (H W) over frames (N, 1, H, W)."""
@@ -225,6 +253,19 @@ class VAELSTM(WorldModel):
         if stage == "vae":
             return list(self.encoder.parameters()) + list(self.decoder.parameters())
         return list(self.lstm.parameters()) + list(self.head.parameters())
+
+    def stage_goal(self, stage: str, frames: Tensor) -> dict | None:
+        """Stage "vae": sharp reconstructions of the validation frames (N, T, 1, H, W), ratio <= sharp_ratio."""
+        self._check_stage(stage)
+        if stage != "vae" or self.sharp_ratio == 0:
+            return None
+        ratio = self.reconstruction(frames)["ratio"]
+        return {
+            "measure": "reconstruction_ratio",
+            "value": ratio,
+            "target": self.sharp_ratio,
+            "met": ratio <= self.sharp_ratio,
+        }
 
     def stage_loss(self, stage: str, frames: Tensor, motors: Tensor | None, n_observed: int):
         """Stage "vae": the VAE loss over frames drawn from each sequence. Stage "lstm", the VAE frozen:

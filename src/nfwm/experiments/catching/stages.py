@@ -90,12 +90,16 @@ def completed(model: torch.nn.Module, scfg: RunConfig, stage_dir: Path, device) 
     return {**payload["summary"], "resumed": True, "skipped": True}
 
 
-def run_stage(model, scfg: RunConfig, stage_dir: Path, make_data, device, eval_fn=None, progress=True) -> dict:
-    """fit one stage, unless its checkpoint says it is complete (then its data is never built)."""
+def run_stage(
+    model, scfg: RunConfig, stage_dir: Path, make_data, device, eval_fn=None, progress=True, make_validation=None
+) -> dict:
+    """fit one stage, unless its checkpoint says it is complete (then its data is never built);
+    make_validation builds the held-out set its goals are checked on."""
     done = completed(model, scfg, stage_dir, device)
     if done is not None:
         return done
-    return fit(model, scfg, stage_dir, make_data(), eval_fn=eval_fn, progress=progress)
+    validation = None if make_validation is None else make_validation()
+    return fit(model, scfg, stage_dir, make_data(), eval_fn=eval_fn, progress=progress, validation=validation)
 
 
 def world_model_stage(cfg: RunConfig, world, run_dir: Path, device, wall: dict, progress: bool):
@@ -127,6 +131,7 @@ def world_model_stage(cfg: RunConfig, world, run_dir: Path, device, wall: dict, 
             device,
             wm_eval,
             progress,
+            lambda: datasets.validation_set("arm", cfg.data.seq_len, cfg.seed, cfg.data.world),
         )
     )
     world_model.eval().requires_grad_(False)
