@@ -102,13 +102,16 @@ def channel_grid(maps: np.ndarray, scales: np.ndarray, cols: int) -> np.ndarray:
 
 
 def label(img: np.ndarray, texts: list[tuple[int, str]]) -> np.ndarray:
-    """Write short texts at x offsets on a dark strip above img (Pillow's default font)."""
+    """Write short texts at x offsets on a dark strip above img (Pillow's default font). A text too
+    wide for the picture keeps only its part before a double space (the rest is a gloss)."""
     from PIL import Image, ImageDraw
 
     strip = np.full((14, img.shape[1], 3), 20, np.uint8)
     canvas = Image.fromarray(np.concatenate([strip, img], axis=0))
     draw = ImageDraw.Draw(canvas)
     for x, text in texts:
+        if x + 2 + draw.textlength(text) > img.shape[1]:
+            text = text.split("  ")[0]
         draw.text((x + 2, 1), text, fill=(235, 235, 235))
     return np.asarray(canvas)
 
