@@ -1,8 +1,8 @@
-"""The arguments of `nfwm report`, `nfwm reproduce` and `nfwm animate`, defined without importing
+"""The arguments of `nfwm report`, `nfwm reproduce`, `nfwm animate` and `nfwm serve`, defined without importing
 torch or SciPy, so that `nfwm --help` and `nfwm COMMAND --help` answer at once.
 
 Each command runs in the module beside what it runs (nfwm.analysis.report, nfwm.sweep.reproduce,
-nfwm.animate); its `add_arguments` calls the function here. The names below repeat those of the
+nfwm.animate, nfwm.serve); its `add_arguments` calls the function here. The names below repeat those of the
 heavy modules, and tests/test_cli.py checks that they agree.
 """
 
@@ -12,7 +12,7 @@ import argparse
 
 from .config import EXPERIMENTS
 
-WORLD_NAMES = ("ballistic", "puck", "arm")
+WORLD_NAMES = ("ballistic", "puck", "arm", "balls")
 """nfwm.worlds.WORLD_NAMES."""
 PRETRAINED = ("ballistic", "arm")
 """nfwm.animate.PRETRAINED: the shipped checkpoints."""
@@ -123,3 +123,21 @@ def add_animate_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--fps", type=int, default=10)
     parser.add_argument("--scale", type=int, default=0, help="pixel upscaling (0: automatic)")
+
+
+def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments of `nfwm serve`."""
+    parser.add_argument(
+        "run_dir",
+        nargs="?",
+        default=None,
+        help="a run directory, or a runs root holding <experiment>/<world>/<model>/seed<k> "
+        "(default: the shipped ballistic and arm fields)",
+    )
+    parser.add_argument("--pretrained", choices=PRETRAINED, default=None, help="one shipped field instead of a run")
+    parser.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)"
+    )
+    parser.add_argument("--port", type=int, default=8000, help="port (default 8000; 0: a free one)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of the server (default 1)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the balls that 'drop ball' draws")

@@ -3,6 +3,7 @@
 ballistic   one ball under gravity, 32 x 32 (Experiment 1)
 puck        a puck with friction bouncing in a box, 32 x 32 (Experiment 1)
 arm         a two-link EPH arm catching a falling ball, 120 x 45 (Experiments 2-3)
+balls       two independent balls under gravity, 32 x 32, half of them passing close (crowding)
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ _WORLD_CLASSES = {
     "ballistic": ("nfwm.worlds.ballistic", "BallisticWorld"),
     "puck": ("nfwm.worlds.puck", "PuckWorld"),
     "arm": ("nfwm.worlds.arm", "ArmWorld"),
+    "balls": ("nfwm.worlds.balls", "BallsWorld"),
 }
 WORLD_NAMES = tuple(_WORLD_CLASSES)
 
