@@ -6,6 +6,7 @@
     nfwm report RUNS_DIR                  results.json, results_macros.tex, report.md, figures
     nfwm reproduce --preset quick         the whole grid of runs, then the report
     nfwm animate RUN_DIR --out FILE.gif   the field's channels, prediction and truth over a rollout
+    nfwm serve [RUN_DIR]                  a live page: launch a ball or drive the arm, watch the field predict
 
 Errors a user can fix print one line and exit with status 2. Building the parser imports
 neither torch nor SciPy (the arguments of the commands defined elsewhere are in nfwm.cli_args):
@@ -18,7 +19,13 @@ import argparse
 import sys
 
 from . import __version__
-from .cli_args import WORLD_NAMES, add_animate_arguments, add_report_arguments, add_reproduce_arguments
+from .cli_args import (
+    WORLD_NAMES,
+    add_animate_arguments,
+    add_report_arguments,
+    add_reproduce_arguments,
+    add_serve_arguments,
+)
 from .io import NfwmError
 
 
@@ -95,7 +102,7 @@ def _train(args) -> int:
     from .precision import resolve_device
     from .training import TrainingInterrupted
 
-    world = args.world or ("arm" if args.experiment == "catching" else "ballistic")
+    world = args.world or {"catching": "arm", "crowding": "balls"}.get(args.experiment, "ballistic")
     overrides = list(args.set)
     if args.device:
         overrides.append(f"train.device={args.device}")
@@ -134,12 +141,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_models)
 
     p = sub.add_parser("train", help="run or resume one run (experiment x world x model x seed)")
-    p.add_argument("--experiment", choices=("prediction", "catching"), default="prediction")
+    p.add_argument("--experiment", choices=("prediction", "catching", "crowding"), default="prediction")
     p.add_argument(
         "--world",
         choices=WORLD_NAMES,
         default=None,
-        help="prediction: ballistic or puck (default ballistic); catching: arm",
+        help="prediction: ballistic or puck (default ballistic); catching: arm; crowding: balls",
     )
     p.add_argument("--model", default="neural_field", help="neural_field, vae_lstm, conv_lstm (catching also: physics)")
     p.add_argument("--seed", type=int, default=0)
@@ -176,6 +183,12 @@ def build_parser() -> argparse.ArgumentParser:
             "nfwm.animate",
             add_animate_arguments,
             "the field's channels, prediction and truth over a rollout, as GIF or MP4",
+        ),
+        (
+            "serve",
+            "nfwm.serve",
+            add_serve_arguments,
+            "a live page on 127.0.0.1: launch a ball or drive the arm and watch the field predict",
         ),
     ):
         p = sub.add_parser(name, help=help_text)

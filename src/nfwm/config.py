@@ -46,7 +46,7 @@ from .io import NfwmError, atomic_write_text
 from .presets import load_preset, parse_override, shipped_presets  # noqa: F401 (the config API)
 from .runs import run_dir_for
 
-EXPERIMENTS = ("prediction", "catching")
+EXPERIMENTS = ("prediction", "catching", "crowding")
 SECTIONS = ("data", "train", "model", "extra")
 # Keys a preset may hold at its top level besides the experiment tables.
 PRESET_TOP_KEYS = ("sweep", "description")
@@ -135,8 +135,8 @@ class ModelConfig:
 class RunConfig:
     """Everything that defines one run: what is trained, on what, and how."""
 
-    experiment: Literal["prediction", "catching"] = "prediction"
-    """Which experiment of the paper."""
+    experiment: Literal["prediction", "catching", "crowding"] = "prediction"
+    """Which experiment of the paper (crowding: the paper's open prediction, Experiment 4)."""
     world: str = "ballistic"
     """Which world the sequences come from."""
     seed: int = 0

@@ -2,6 +2,7 @@
 
     prediction   Experiment 1: blind prediction on ballistic and puck (prediction.py)
     catching     Experiment 2: catching policy learned inside a frozen world model (catching/)
+    crowding     Experiment 4: two balls passing close, the paper's open prediction (crowding.py)
 
 Experiment 3 (body schema) has no runs of its own: it is an analysis of the catching runs'
 arm world models (`nfwm.analysis.body_schema`).
@@ -18,8 +19,12 @@ from pathlib import Path
 
 from ..runs import METRICS_FILE, run_dir_for
 
-EXPERIMENTS = {"prediction": "nfwm.experiments.prediction", "catching": "nfwm.experiments.catching"}
-WORLDS = {"prediction": ("ballistic", "puck"), "catching": ("arm",)}
+EXPERIMENTS = {
+    "prediction": "nfwm.experiments.prediction",
+    "catching": "nfwm.experiments.catching",
+    "crowding": "nfwm.experiments.crowding",
+}
+WORLDS = {"prediction": ("ballistic", "puck"), "catching": ("arm",), "crowding": ("balls",)}
 """The worlds each experiment runs on."""
 DONE_FILE = METRICS_FILE
 """The file whose presence marks a run finished (`nfwm.runs.METRICS_FILE`)."""

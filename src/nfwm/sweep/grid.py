@@ -12,17 +12,21 @@ from ..runs import run_dir_for, run_key
 
 CATCHING_WORLD = "arm"
 """The world of the catching experiment (the only one it has)."""
+CROWDING_WORLD = "balls"
+"""The world of the crowding experiment (the only one it has)."""
 
 SWEEP_DEFAULTS: dict = {
-    "experiments": ["prediction", "catching"],
+    "experiments": ["prediction", "catching", "crowding"],
     "seeds": 3,
     "prediction_worlds": ["ballistic", "puck"],
     "prediction_models": ["neural_field", "vae_lstm"],
     "catching_models": ["neural_field", "vae_lstm", "physics"],
+    "crowding_models": [],
     "skip": [],
 }
 """The keys of a preset's [sweep] table and their defaults. `seeds` runs seeds 0..seeds-1; `skip`
-lists run groups, "experiment/world/model", that the grid leaves out (each must be in it)."""
+lists run groups, "experiment/world/model", that the grid leaves out (each must be in it). The
+crowding experiment, beyond the paper, runs only in a preset that lists its `crowding_models`."""
 
 _NAME = re.compile(r"[A-Za-z0-9_\-]+")
 
@@ -32,7 +36,7 @@ class RunSpec:
     """One run of the grid."""
 
     experiment: str
-    """prediction or catching."""
+    """prediction, catching or crowding."""
     world: str
     """The world its sequences come from."""
     model: str
@@ -119,6 +123,7 @@ def _allowed_names(key: str) -> tuple[str, ...]:
         "prediction_worlds": WORLD_NAMES,
         "prediction_models": tuple(MODELS),
         "catching_models": (*MODELS, "physics", "physics_predictor"),
+        "crowding_models": tuple(MODELS),
     }[key]
 
 
@@ -130,12 +135,8 @@ def grid(preset: dict, seeds: int | None = None, experiments=None, name: str = "
     s = sweep_settings(preset, name)
     n_seeds = s["seeds"] if seeds is None else _check_seeds(seeds, "seeds")
     exps = s["experiments"] if experiments is None else _check_names(experiments, "experiments", EXPERIMENTS)
-    groups = [
-        (exp, world, model)
-        for exp in EXPERIMENTS
-        for world in (s["prediction_worlds"] if exp == "prediction" else [CATCHING_WORLD])
-        for model in s[f"{exp}_models"]
-    ]
+    worlds = {"prediction": s["prediction_worlds"], "catching": [CATCHING_WORLD], "crowding": [CROWDING_WORLD]}
+    groups = [(exp, world, model) for exp in EXPERIMENTS for world in worlds[exp] for model in s[f"{exp}_models"]]
     unknown = [g for g in s["skip"] if tuple(g.split("/")) not in groups]
     if unknown:
         raise NfwmError(
