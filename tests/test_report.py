@@ -150,7 +150,16 @@ def build_runs(root: Path, seeds=SEEDS, skip: tuple = (), conv_lstm: bool = Fals
                             "mse": 1e-4 * (1 + i),
                             "empty_frame_mse": 3e-3,
                             "ratio": 1e-4 * (1 + i) / 3e-3,
-                        }
+                        },
+                        # seed i trained its VAE 600 + 300 i steps; the last one never got sharp
+                        "train": {
+                            "stages": {
+                                "vae": {
+                                    "steps": 600 + 300 * i,
+                                    "goal": [{"step": 600 + 300 * i, "met": i < len(seeds) - 1}],
+                                }
+                            }
+                        },
                     }
                     if model == "vae_lstm"
                     else {}
@@ -226,7 +235,11 @@ def test_the_vae_reconstruction_is_reported_per_world(full):
     rec = doc["beyond_paper"]["ballistic"]["vae_reconstruction"]
     assert list(rec) == ["vae_lstm"] and rec["vae_lstm"]["n"] == 3
     assert rec["vae_lstm"]["median"] == pytest.approx(2e-4 / 3e-3) and rec["vae_lstm"]["mse"] == pytest.approx(2e-4)
-    assert "VAE reconstructions of the held-out frames" in paths["report"].read_text()
+    assert rec["vae_lstm"]["vae_steps"] == {"0": 600.0, "1": 900.0, "2": 1200.0}  # results.json: seeds as keys
+    assert rec["vae_lstm"]["sharp_on_validation"] == {"0": True, "1": True, "2": False}
+    text = paths["report"].read_text()
+    assert "VAE reconstructions of the held-out frames" in text
+    assert "| 600, 900, 1,200 | 2 of 3 seeds |" in text
 
 
 def test_the_convlstm_is_judged_on_each_benefit_of_the_field(full):

@@ -23,7 +23,7 @@ from ..runs import run_key
 from . import body_schema as schema
 from . import metrics, stats
 from .macros import MOTOR_CHANNELS
-from .runs import ROLLOUTS_FILE, Run, per_seed
+from .runs import ROLLOUTS_FILE, Run, lookup, per_seed
 
 # The run groups whose numbers the paper's macros need: (experiment, world) -> models.
 EXPECTED = {
@@ -205,6 +205,13 @@ def prediction(metrics_by: dict, n_boot: int, values: dict) -> tuple[dict, dict]
                     **stats.summary(list(ratio_by_seed.values())),
                     "mse": seed_median(ms, "vae_reconstruction.mse"),
                     "empty_frame_mse": seed_median(ms, "vae_reconstruction.empty_frame_mse"),
+                    # how long each seed's VAE trained (its goal extends it) and whether it met its goal
+                    "vae_steps": per_seed(ms, "train.stages.vae.steps"),
+                    "sharp_on_validation": {
+                        seed: bool(m["train"]["stages"]["vae"]["goal"][-1]["met"])
+                        for seed, m in sorted(ms.items())
+                        if lookup(m, "train.stages.vae.goal")
+                    },
                 }
         nf, vae = (list(values[f"prediction/{world}/{m}"].values()) for m in ("neural_field", "vae_lstm"))
         res[world]["nf_vs_vae"] = stats.mann_whitney(nf, vae)

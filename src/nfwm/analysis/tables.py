@@ -196,13 +196,17 @@ def prediction(beyond: dict) -> list[str]:
                 "VAE reconstructions of the held-out frames (ratio = reconstruction MSE / empty-frame MSE; "
                 "sharp at most 0.1):",
                 "",
-                "| model | n | ratio median | ratio IQR | reconstruction MSE | empty-frame MSE |",
-                "|---|---|---|---|---|---|",
+                "| model | n | ratio median | ratio IQR | reconstruction MSE | empty-frame MSE | VAE steps per seed "
+                "| sharp on the validation frames |",
+                "|---|---|---|---|---|---|---|---|",
             ]
             for model, r in beyond[world]["vae_reconstruction"].items():
+                steps = ", ".join(f"{int(v):,}" for v in r.get("vae_steps", {}).values()) or "-"
+                sharp = r.get("sharp_on_validation", {})
+                sharp_text = f"{sum(sharp.values())} of {len(sharp)} seeds" if sharp else "not checked"
                 L.append(
                     f"| {label(model)} | {r['n']} | {g(r['median'])} | {g(r['iqr_low'])}-{g(r['iqr_high'])} | "
-                    f"{g(r['mse'])} | {g(r['empty_frame_mse'])} |"
+                    f"{g(r['mse'])} | {g(r['empty_frame_mse'])} | {steps} | {sharp_text} |"
                 )
             L.append("")
     L += [
