@@ -242,3 +242,312 @@ def summarise(m: dict[str, np.ndarray], close_px: float) -> dict:
     out["interference"] = c / f if math.isfinite(c) and math.isfinite(f) and f > 0 else float("nan")
     out["swap_excess"] = out["close"]["swap"] - out["far"]["swap"]
     return out
+
+
+# --------------------------------------------------------------------------- the report
+
+CROWDING_MODELS = ("neural_field", "vae_lstm", "conv_lstm")
+"""The models of the crowding runs, in the report's order (others found are added after them)."""
+ONE_BALL_MODELS = ("neural_field", "vae_lstm", "conv_lstm")
+"""Experiment 1's ballistic models scored on the two-ball test set as references, where their runs exist."""
+SUMMARY_MEASURES = ("rel_mse", "swap", "merge_rate")
+"""What the report shows per model: the relative blind MSE, the swap rate, the merge rate."""
+
+
+def _seed_summary(per_seed: dict[int, dict]) -> dict:
+    """Median and IQR over seeds of each summarise() number: by bin, close, far, the interference."""
+    from . import stats
+
+    seeds = sorted(per_seed)
+    out: dict = {"seeds": seeds, "by_bin": {}, "close": {}, "far": {}, "per_seed": {}}
+    for key in MEASURES:
+        arr = np.array([per_seed[s]["by_bin"][key] for s in seeds], dtype=np.float64)  # (S, bins)
+        with np.errstate(all="ignore"), _quiet():
+            out["by_bin"][key] = {
+                "median": np.nanmedian(arr, axis=0).tolist(),
+                "iqr_low": np.nanpercentile(arr, 25, axis=0).tolist(),
+                "iqr_high": np.nanpercentile(arr, 75, axis=0).tolist(),
+            }
+        for side in ("close", "far"):
+            out["close" if side == "close" else "far"][key] = stats.summary([per_seed[s][side][key] for s in seeds])
+    for key in ("interference", "swap_excess"):
+        vals = [per_seed[s][key] for s in seeds]
+        out[key] = stats.summary(vals)
+        out["per_seed"][key] = dict(zip(seeds, vals))
+    out["per_seed"]["close_swap"] = {s: per_seed[s]["close"]["swap"] for s in seeds}
+    out["per_seed"]["far_swap"] = {s: per_seed[s]["far"]["swap"] for s in seeds}
+    out["close_px"] = per_seed[seeds[0]]["close_px"]
+    out["n_close"] = per_seed[seeds[0]]["close"]["n"]
+    out["n_far"] = per_seed[seeds[0]]["far"]["n"]
+    return out
+
+
+class _quiet:
+    """Silence numpy's all-NaN slice warnings (an empty bin stays NaN, as it should)."""
+
+    def __enter__(self):
+        import warnings
+
+        self._w = warnings.catch_warnings()
+        self._w.__enter__()
+        warnings.simplefilter("ignore", RuntimeWarning)
+
+    def __exit__(self, *exc):
+        self._w.__exit__(*exc)
+
+
+def references(cfg, one_ball_runs: dict[str, dict[int, object]], notes: list[str], device: str = "cpu") -> dict:
+    """The references on the crowding test set of `cfg` (a crowding run's config): the true frames as the
+    prediction (the measures' own floor), the shipped pretrained ballistic field, and every Experiment 1
+    ballistic run of `one_ball_runs` ({model: {seed: run dir}}), each {"label", "per_seed": {seed: summarise()}}."""
+    import torch
+
+    from .. import data as datasets
+    from ..api import from_pretrained
+    from ..experiments import crowding as experiment
+
+    world, test = datasets.dataset(cfg.world, cfg.data.n_test, cfg.data.seq_len, datasets.TEST_SEED, cfg.data.world)
+    n_obs, close_px = cfg.data.n_observed, world.params.close_px
+    truth = sequence_measures(test.frames[:, 1:].numpy(), test.frames.numpy(), test.positions.numpy(), n_obs, close_px)
+    out = {"truth": {"label": "true frames (the measures' floor)", "per_seed": {0: summarise(truth, close_px)}}}
+    torch.manual_seed(0)
+    models = {"pretrained_ballistic": ("pretrained ballistic field (one ball)", {0: "ballistic"})}
+    for m, dirs in one_ball_runs.items():
+        models[f"one_ball_{m}"] = (f"Exp. 1 {m.replace('_', ' ')} (one ball)", dirs)
+    for key, (label, sources) in models.items():
+        per_seed = {}
+        for seed, source in sorted(sources.items()):
+            try:
+                model = from_pretrained(source, device)
+            except Exception as exc:  # an unreadable checkpoint is a note, not the end of the report
+                notes.append(f"crowding reference {source}: not scored ({type(exc).__name__}: {exc})")
+                continue
+            _, m = experiment.measure(model, test, n_obs, close_px, device)
+            per_seed[seed] = summarise(m, close_px)
+        if per_seed:
+            out[key] = {"label": label, "per_seed": per_seed}
+    return out
+
+
+def analyse(runs_dir, notes: list[str] | None = None, with_references: bool = True) -> dict | None:
+    """The report's crowding section from the finished crowding runs of runs_dir, None without any.
+
+    {"bins_px", "close_px", "test", "models": {model: _seed_summary}, "references": {key: _seed_summary
+    plus "label"}, "findings": [...]}."""
+    from ..config import load_config
+    from .runs import finished_runs, read_metrics
+
+    notes = [] if notes is None else notes
+    found = finished_runs(runs_dir)
+    groups = {m: d for (e, w, m), d in found.items() if e == "crowding"}
+    if not groups:
+        return None
+    order = [m for m in CROWDING_MODELS if m in groups] + sorted(m for m in groups if m not in CROWDING_MODELS)
+    models = {}
+    for m in order:
+        per_seed = {}
+        for seed, d in sorted(groups[m].items()):
+            c = read_metrics(d).get("crowding")
+            if c is None:
+                notes.append(f"{d}: metrics.json has no crowding measures")
+            else:
+                per_seed[seed] = c
+        if per_seed:
+            models[m] = _seed_summary(per_seed)
+    first = next(iter(next(iter(groups.values())).values()))
+    cfg = load_config(first / "config.toml")
+    close_px = next(iter(models.values()))["close_px"] if models else float("nan")
+    refs = {}
+    if with_references:
+        one_ball = {m: found[g] for m in ONE_BALL_MODELS if (g := ("prediction", "ballistic", m)) in found}
+        for key, r in references(cfg, one_ball, notes).items():
+            refs[key] = {"label": r["label"], **_seed_summary(r["per_seed"])}
+    a = {
+        "bins_px": list(DISTANCE_BINS_PX),
+        "close_px": close_px,
+        "test": {"n_test": cfg.data.n_test, "seq_len": cfg.data.seq_len, "n_observed": cfg.data.n_observed},
+        "models": models,
+        "references": refs,
+    }
+    a["findings"], a["line"] = findings(a), findings_line(a)
+    return a
+
+
+LABELS = {"neural_field": "neural field", "vae_lstm": "VAE-LSTM", "conv_lstm": "ConvLSTM"}
+
+
+def _fmt_seeds(by_seed: dict, f) -> str:
+    return ", ".join(f(v) for _, v in sorted(by_seed.items()))
+
+
+def _ratio(x) -> str:
+    return f"{x:.2f}" if np.isfinite(x) else "n/a"
+
+
+def _pct(x) -> str:
+    return f"{100 * x:.1f}%" if np.isfinite(x) else "n/a"
+
+
+def _interference(m: dict) -> str:
+    """'median (seed values)' of a model's interference."""
+    return f"{_ratio(m['interference']['median'])} ({_fmt_seeds(m['per_seed']['interference'], _ratio)})"
+
+
+def proximity(m: dict) -> str:
+    """How a model's interference (close over far relative blind MSE) reads over its seeds: "above 1 on
+    every seed", "below 1 on every seed" or "not on every seed on one side of 1"."""
+    v = np.array(list(m["per_seed"]["interference"].values()), dtype=np.float64)
+    if len(v) and np.isfinite(v).all() and (v > 1).all():
+        return "above 1 on every seed"
+    if len(v) and np.isfinite(v).all() and (v < 1).all():
+        return "below 1 on every seed"
+    return "not on one side of 1 on every seed"
+
+
+def findings(a: dict) -> list[dict]:
+    """The crowding findings, each phrased by rule from the numbers: {"claim", "ours", "status"}.
+
+    1. The field's interference depends on proximity: its close / far relative blind MSE is above 1 on
+       every seed ("supported"), below 1 on every seed or mixed ("not supported").
+    2. More or less than the VAE-LSTM's: the median interference over seeds, the larger is "more".
+    3. Swaps: the close and far swap rates (medians over seeds), the field's excess against the VAE-LSTM's.
+    """
+    models, px = a["models"], a["close_px"]
+    out = []
+    nf, vae = models.get("neural_field"), models.get("vae_lstm")
+    ours = "; ".join(f"{LABELS.get(k, k)} {_interference(m)}" for k, m in models.items())
+    status = (
+        "not measured" if nf is None else ("supported" if proximity(nf) == "above 1 on every seed" else "not supported")
+    )
+    out.append(
+        {
+            "claim": f"The neural field's blind error depends on proximity: its relative blind MSE in the sequences "
+            f"passing within {px:g} px over that in the others (median over seeds; per seed) is above 1 on every seed",
+            "ours": ours,
+            "status": status,
+        }
+    )
+    if nf is not None and vae is not None:
+        a_, b_ = nf["interference"]["median"], vae["interference"]["median"]
+        more = "more" if a_ > b_ else "less" if a_ < b_ else "as much"
+        out.append(
+            {
+                "claim": "The neural field's proximity-dependent interference against the VAE-LSTM's (median ratios)",
+                "ours": f"{_ratio(a_)} vs {_ratio(b_)}: {more} than the VAE-LSTM's",
+                "status": more if np.isfinite(a_) and np.isfinite(b_) else "not measured",
+            }
+        )
+    swap = "; ".join(
+        f"{LABELS.get(k, k)} {_pct(m['close']['swap']['median'])} vs {_pct(m['far']['swap']['median'])}"
+        for k, m in models.items()
+    )
+    out.append(
+        {
+            "claim": f"Identity swaps across the closest approach, sequences within {px:g} px vs the others (medians)",
+            "ours": swap,
+            "status": "measured",
+        }
+    )
+    return out
+
+
+def findings_line(a: dict) -> str:
+    """One sentence of the findings, phrased by rule."""
+    nf, vae = a["models"].get("neural_field"), a["models"].get("vae_lstm")
+    if nf is None:
+        return "Crowding: no finished neural-field crowding run, so its proximity dependence is not measured."
+    px, i_nf = a["close_px"], nf["interference"]["median"]
+    where = proximity(nf)
+    depends = "depends" if where == "above 1 on every seed" else "does not clearly depend"
+    line = (
+        f"Crowding: the neural field's blind error relative to the empty frame is {_ratio(i_nf)}x as high in sequences "
+        f"whose balls pass within {px:g} px as in the others ({where}): its interference {depends} on proximity"
+    )
+    if vae is not None:
+        i_vae = vae["interference"]["median"]
+        more = "more" if i_nf > i_vae else "less" if i_nf < i_vae else "as much"
+        line += f", {more} than the VAE-LSTM's ({_ratio(i_vae)}x, {proximity(vae)})"
+    c, f = nf["close"]["swap"]["median"], nf["far"]["swap"]["median"]
+    return line + f"; the field swaps identities in {_pct(c)} of the close sequences and {_pct(f)} of the others."
+
+
+# --------------------------------------------------------------------------- macros and report.md
+
+MACRO_TAGS = {
+    "neural_field": "NF",
+    "vae_lstm": "VAE",
+    "conv_lstm": "ConvLSTM",
+    "truth": "Truth",
+    "pretrained_ballistic": "PretrainedNF",
+    "one_ball_neural_field": "OneBallNF",
+    "one_ball_vae_lstm": "OneBallVAE",
+    "one_ball_conv_lstm": "OneBallConvLSTM",
+}
+"""The name of each model and reference inside a crowding macro."""
+
+
+def macro_values(a: dict | None) -> dict[str, tuple[str, object]]:
+    """Our crowding macros, {name: (format, value)}, names prefixed "crowding" (never the paper's)."""
+    if a is None:
+        return {}
+    out: dict[str, tuple[str, object]] = {
+        "crowdingClosePx": ("ratio", a["close_px"]),
+        "crowdingNumTest": ("count", a["test"]["n_test"]),
+    }
+    entries = {**a["models"], **a["references"]}
+    for key, m in entries.items():
+        tag = "crowding" + MACRO_TAGS.get(key, "".join(p.capitalize() for p in key.split("_")))
+        out[f"{tag}NumSeeds"] = ("count", len(m["seeds"]))
+        out[f"{tag}InterferenceMedian"] = ("selectivity", m["interference"]["median"])
+        for side in ("close", "far"):
+            S = side.capitalize()
+            out[f"{tag}{S}RelMSEMedian"] = ("rate", m[side]["rel_mse"]["median"])
+            out[f"{tag}{S}SwapRateMedian"] = ("percent", m[side]["swap"]["median"])
+            out[f"{tag}{S}MergeRateMedian"] = ("percent", m[side]["merge_rate"]["median"])
+    return out
+
+
+def bin_labels(bins=DISTANCE_BINS_PX) -> list[str]:
+    return [f"[{lo:g}, {hi:g})" if math.isfinite(hi) else f">= {lo:g}" for lo, hi in zip(bins[:-1], bins[1:])]
+
+
+def markdown(a: dict | None) -> list[str]:
+    """report.md's crowding section (nothing without crowding runs)."""
+    if a is None:
+        return []
+    t = a["test"]
+    L = [
+        "## Crowding (Experiment 4, beyond the paper)",
+        "",
+        f"Two balls, {t['n_test']} test sequences of {t['seq_len']} frames ({t['n_observed']} observed); close: the "
+        f"minimum centre distance over the blind steps under {a['close_px']:g} px (docs/crowding.md). Relative MSE: "
+        "blind MSE over the empty frame's, per sequence. Medians over seeds; macros in crowding_macros.tex.",
+        "",
+        a["line"],
+        "",
+        "| finding | ours | verdict |",
+        "|---|---|---|",
+    ]
+    L += [f"| {f['claim']} | {f['ours']} | **{f['status']}** |" for f in a["findings"]]
+    L += [
+        "",
+        "| model | seeds | close / far relative MSE | interference (per seed) | swaps close / far | "
+        "merges close / far |",
+        "|---|---|---|---|---|---|",
+    ]
+    for key, m in {**a["models"], **a["references"]}.items():
+        name = m.get("label", LABELS.get(key, key))
+        L.append(
+            f"| {name} | {len(m['seeds'])} | {_ratio(m['close']['rel_mse']['median'])} / "
+            f"{_ratio(m['far']['rel_mse']['median'])} | {_interference(m)} | {_pct(m['close']['swap']['median'])} / "
+            f"{_pct(m['far']['swap']['median'])} | {_pct(m['close']['merge_rate']['median'])} / "
+            f"{_pct(m['far']['merge_rate']['median'])} |"
+        )
+    labels = bin_labels(a["bins_px"])
+    for measure, name, f in (("rel_mse", "relative blind MSE", _ratio), ("swap", "swap rate", _pct)):
+        L += ["", f"The {name} by minimum centre distance (px), median over seeds:", ""]
+        L += ["| model | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+        for key, m in {**a["models"], **a["references"]}.items():
+            cells = [f(v) for v in m["by_bin"][measure]["median"]]
+            L.append(f"| {m.get('label', LABELS.get(key, key))} | " + " | ".join(cells) + " |")
+    return L + [""]

@@ -15,6 +15,10 @@
     performance_profile   Exp. 2: rliable's performance profile of the real catch rates, the
                           fraction of runs whose catch rate exceeds tau, per model, with a
                           percentile bootstrap 95% band over seeds
+    crowding              Exp. 4 (beyond the paper): relative blind MSE, swap rate and merge rate
+                          against the minimum distance of the two balls, per model, median and
+                          IQR over seeds, the references dashed (analysis.crowding); drawn only
+                          where crowding runs exist
 
 `write_figures(runs_dir, out_dir)` writes every figure whose runs exist. A figure with no
 runs at all is skipped with a note; a figure with some of its models missing is drawn with
@@ -493,6 +497,37 @@ def fig_performance_profile(runs_dir, out_dir, notes: list | None = None, n_boot
 # --------------------------------------------------------------------------- all
 
 
+def fig_crowding(runs_dir, out_dir, notes: list | None = None, crowding: dict | None = None) -> list[Path]:
+    """Exp. 4: each crowding measure against the minimum centre distance (one point per distance bin),
+    median and IQR over seeds per model; the references (true frames, one-ball models) dashed."""
+    from . import crowding as crowd
+
+    a = crowding if crowding is not None else crowd.analyse(runs_dir, notes)
+    if a is None:
+        raise MissingRuns("crowding: no finished crowding run")
+    labels = crowd.bin_labels(a["bins_px"])
+    x = np.arange(len(labels))
+    panels = (("rel_mse", "blind MSE / empty frame's"), ("swap", "swap rate"), ("merge_rate", "merge rate"))
+    fig = new_figure(9.6, 3.0, layout="constrained")
+    axes = fig.subplots(1, len(panels))
+    greys = iter(("0.2", "0.45", "0.6", "0.7", "0.8"))
+    lines = [(m, LABELS.get(k, k), COLOURS.get(k, "k"), "-") for k, m in a["models"].items()]
+    lines += [(m, m["label"], next(greys, "0.8"), "--") for m in a["references"].values()]
+    for ax, (key, title) in zip(axes, panels):
+        for m, name, colour, ls in lines:
+            v = m["by_bin"][key]
+            med, lo, hi = (np.asarray(v[s], dtype=np.float64) for s in ("median", "iqr_low", "iqr_high"))
+            ax.plot(x, med, ls, color=colour, marker="o", ms=3, lw=1.2, label=f"{name} (n={len(m['seeds'])})")
+            if len(m["seeds"]) > 1:
+                ax.fill_between(x, lo, hi, color=colour, alpha=0.2, lw=0)
+        ax.axvline(np.searchsorted(a["bins_px"], a["close_px"]) - 0.5, color="0.5", lw=0.8, ls=":")
+        ax.set_xticks(x, labels, fontsize=6, rotation=30)
+        ax.set_xlabel("minimum centre distance, px")
+        ax.set_title(title, fontsize=9)
+    axes[0].legend(fontsize=5, frameon=False)
+    return save(fig, out_dir, "crowding")
+
+
 FIGURES = {
     "fig2_trajectories": fig_trajectories,
     "fig3_arm_prediction": fig_arm_prediction,
@@ -502,16 +537,23 @@ FIGURES = {
     "horizon_error": fig_horizon_error,
     "performance_profile": fig_performance_profile,
 }
+"""The paper's figures and ours beside them; fig_crowding is drawn by write_figures when crowding runs exist."""
 
 
 def write_figures(
-    runs_dir, out_dir, notes: list | None = None, body_schema_maps: dict | None = None, n_boot: int = N_BOOT
+    runs_dir,
+    out_dir,
+    notes: list | None = None,
+    body_schema_maps: dict | None = None,
+    n_boot: int = N_BOOT,
+    crowding: dict | None = None,
 ) -> list[Path]:
     """Every figure whose runs exist, as PDF and PNG under out_dir; returns the files written.
 
     A figure without runs is skipped: its note goes to `notes` (if given) and to stderr.
     body_schema_maps: the Fig. 6 maps when the caller computed them already. n_boot: the
-    resamples of the performance profile's bootstrap band.
+    resamples of the performance profile's bootstrap band. crowding: analysis.crowding.analyse's
+    dict of the runs (None: no crowding runs), from which the crowding figure is drawn.
     """
     notes = [] if notes is None else notes
     written = []
@@ -525,4 +567,6 @@ def write_figures(
             notes.append(f"{name} skipped: {exc}")
         for n in notes[start:]:
             print(f"nfwm: {n}", file=sys.stderr)
+    if crowding is not None:  # beyond the paper: only where the crowding runs are
+        written += fig_crowding(runs_dir, out_dir, notes=notes, crowding=crowding)
     return written

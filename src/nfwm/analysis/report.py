@@ -11,6 +11,9 @@
                             where it ran; one line per finding of the paper saying whether our
                             runs reproduce its direction; the missing runs
         figures/            analysis.figures.write_figures (PDF and PNG of each figure)
+        crowding_macros.tex the crowding experiment's macros (analysis.crowding.macro_values), beyond
+                            the paper's and in their own file; results.json "crowding", a section of
+                            report.md (only where crowding runs are finished)
 
 The runs are found and read by analysis.runs, each experiment is analysed by
 analysis.experiments (Experiment 3 by analysis.body_schema), report.md is laid out by
@@ -32,7 +35,7 @@ import numpy as np
 
 from .. import __version__
 from ..io import NfwmError, atomic_write_json, atomic_write_text
-from . import experiments, macros, stats
+from . import crowding, experiments, macros, stats
 
 # The names marked F401 lived here before the analysis was split up: still importable from here.
 from .experiments import BOOT_SEED, EXPECTED, N_BOOT, compare, describe, finite, ratio, training_precisions  # noqa: F401
@@ -305,12 +308,13 @@ def write_report(
     runs_dir = Path(runs_dir)
     out = Path(out_dir) if out_dir is not None else runs_dir / "report"
     a = analyse(runs_dir, n_boot=n_boot, seeds=seeds)
+    crowd = crowding.analyse(runs_dir, a["missing"]["notes"])
     written, fig_notes = [], []
     if figures:
         from . import figures as figs  # here, so that matplotlib loads only when figures are drawn
 
         written = figs.write_figures(
-            runs_dir, out / "figures", notes=fig_notes, body_schema_maps=a["figure6"], n_boot=n_boot
+            runs_dir, out / "figures", notes=fig_notes, body_schema_maps=a["figure6"], n_boot=n_boot, crowding=crowd
         )
     fig_info = {"written": [str(p.relative_to(out)) for p in written], "notes": fig_notes}
     header = (
@@ -329,9 +333,13 @@ def write_report(
         runs_dir=str(runs_dir),
         figures=fig_info,
     )
+    if crowd is not None:
+        doc["crowding"] = crowd
+        paths["crowding_macros"] = out / "crowding_macros.tex"
+        atomic_write_text(paths["crowding_macros"], macros.render_own_macros(crowding.macro_values(crowd), header))
     atomic_write_json(paths["results"], jsonable(doc))
     atomic_write_text(paths["macros"], macros.render_results(a["results"], header))
-    atomic_write_text(paths["report"], render_markdown(a, runs_dir, fig_info))
+    atomic_write_text(paths["report"], render_markdown(a, runs_dir, fig_info) + "\n".join(crowding.markdown(crowd)))
     return {**paths, **{p.name: p for p in written}}
 
 
@@ -357,6 +365,8 @@ def main(args) -> int:
     print(f"figures: {len(doc['figures']['written'])} files ({len(doc['figures']['notes'])} notes in report.md)")
     for f in doc["findings"]:
         print(f"  [{f['status']}] {f['claim']}")
+    if "crowding" in doc:
+        print(f"  {doc['crowding']['line']}")
     n_missing = len(doc["missing"]["macros"])
     print(
         f"{n_missing} of {len(MACRO_SPECS)} macros missing; {len(doc['missing']['runs'])} runs not finished"
