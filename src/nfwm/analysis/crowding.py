@@ -48,7 +48,7 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from .metrics import as_numpy, squeeze_channel
+from .metrics import as_numpy, quiet_all_nan, squeeze_channel
 
 BLUR_SIGMA_PX = 0.5
 """The small blur before the local maxima are found, pixels."""
@@ -262,7 +262,7 @@ def _seed_summary(per_seed: dict[int, dict]) -> dict:
     out: dict = {"seeds": seeds, "by_bin": {}, "close": {}, "far": {}, "per_seed": {}}
     for key in MEASURES:
         arr = np.array([per_seed[s]["by_bin"][key] for s in seeds], dtype=np.float64)  # (S, bins)
-        with np.errstate(all="ignore"), _quiet():
+        with np.errstate(all="ignore"), quiet_all_nan():
             out["by_bin"][key] = {
                 "median": np.nanmedian(arr, axis=0).tolist(),
                 "iqr_low": np.nanpercentile(arr, 25, axis=0).tolist(),
@@ -280,20 +280,6 @@ def _seed_summary(per_seed: dict[int, dict]) -> dict:
     out["n_close"] = per_seed[seeds[0]]["close"]["n"]
     out["n_far"] = per_seed[seeds[0]]["far"]["n"]
     return out
-
-
-class _quiet:
-    """Silence numpy's all-NaN slice warnings (an empty bin stays NaN, as it should)."""
-
-    def __enter__(self):
-        import warnings
-
-        self._w = warnings.catch_warnings()
-        self._w.__enter__()
-        warnings.simplefilter("ignore", RuntimeWarning)
-
-    def __exit__(self, *exc):
-        self._w.__exit__(*exc)
 
 
 def references(cfg, one_ball_runs: dict[str, dict[int, object]], notes: list[str], device: str = "cpu") -> dict:

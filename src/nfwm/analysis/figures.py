@@ -41,6 +41,7 @@ from ..io import NfwmError, atomic_write, read_jsonl
 from . import body_schema, stats
 from .experiments import BOOT_SEED, N_BOOT
 from .macros import MOTOR_CHANNELS
+from .metrics import quiet_all_nan
 from .runs import LABELS, ROLLOUTS_FILE, lookup, npz_has, per_seed, read_metrics, runs_of
 
 COLOURS = {
@@ -127,7 +128,7 @@ def curves_on_common_steps(curves: list[tuple[np.ndarray, np.ndarray]]) -> tuple
 
 def band(ax, x, values: np.ndarray, colour, label, linestyle="-", log=False, marker=None):
     """Median line and 25-75th percentile band over the first axis of values (n, S)."""
-    with np.errstate(all="ignore"), _quiet():
+    with np.errstate(all="ignore"), quiet_all_nan():
         med = np.nanmedian(values, axis=0)
         lo, hi = np.nanpercentile(values, [25, 75], axis=0)
     ax.plot(x, med, color=colour, linestyle=linestyle, label=label, lw=1.5, marker=marker, ms=3)
@@ -135,20 +136,6 @@ def band(ax, x, values: np.ndarray, colour, label, linestyle="-", log=False, mar
         ax.fill_between(x, lo, hi, color=colour, alpha=0.2, lw=0)
     if log:
         ax.set_yscale("log")
-
-
-class _quiet:
-    """Silence numpy's all-NaN slice warnings (a step no seed logged stays NaN, as it should)."""
-
-    def __enter__(self):
-        import warnings
-
-        self._w = warnings.catch_warnings()
-        self._w.__enter__()
-        warnings.simplefilter("ignore", RuntimeWarning)
-
-    def __exit__(self, *exc):
-        self._w.__exit__(*exc)
 
 
 # --------------------------------------------------------------------------- Fig. 2
@@ -270,7 +257,7 @@ def fig_policy_learning(runs_dir, out_dir, notes: list | None = None) -> list[Pa
         band(right, x, v, COLOURS[m], f"{LABELS[m]} (value)", linestyle=ls)
         real = [(np.asarray(c["eval_step"]), np.asarray(c["real_catch_rate"], float)) for c in cs]
         xe, r = curves_on_common_steps(real)
-        with _quiet():
+        with quiet_all_nan():
             med, lo, hi = np.nanmedian(r, 0), *np.nanpercentile(r, [25, 75], axis=0)
         ax.errorbar(
             xe,

@@ -201,3 +201,18 @@ def selectivity(motor_maps, recon, arm_mask, ball_mask) -> np.ndarray:
 def overall_selectivity(per_channel) -> float:
     """The paper's overall selectivity of one seed: the mean over its M motor channels (NaN if any is NaN)."""
     return float(np.mean(as_numpy(per_channel).astype(np.float64)))
+
+
+class quiet_all_nan:
+    """Silence numpy's all-NaN slice warnings inside the block: a median or percentile over no
+    finite value (an empty bin, a step no seed logged) stays NaN, as it should."""
+
+    def __enter__(self):
+        import warnings
+
+        self._w = warnings.catch_warnings()
+        self._w.__enter__()
+        warnings.simplefilter("ignore", RuntimeWarning)
+
+    def __exit__(self, *exc):
+        self._w.__exit__(*exc)
