@@ -34,7 +34,6 @@ from ..analysis import crowding, metrics
 from ..config import RunConfig
 from ..io import NfwmError, atomic_savez, atomic_write_json
 from ..models import count_parameters
-from ..training import fit
 from . import prediction
 
 WORLD = "balls"
@@ -75,18 +74,9 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     _, train = datasets.dataset(cfg.world, cfg.data.n_train, cfg.data.seq_len, cfg.seed, cfg.data.world)
     t_data = time.perf_counter() - t0
-    model = prediction._model(cfg, world, device)
     n_obs = cfg.data.n_observed
     t1 = time.perf_counter()
-    train_logs = fit(
-        model,
-        cfg,
-        run_dir / "world_model",
-        train,
-        eval_fn=prediction._probe_eval(test, n_obs, device),
-        progress=progress,
-        validation=datasets.validation_set(cfg.world, cfg.data.seq_len, cfg.seed, cfg.data.world),
-    )
+    model, train_logs = prediction.train_world_model(cfg, run_dir, world, train, test, device, progress)
     t_train = time.perf_counter() - t1
     t2 = time.perf_counter()
     preds, m = measure(model, test, n_obs, world.params.close_px, device)

@@ -54,11 +54,6 @@ def predict(model, frames: torch.Tensor, motors, n_observed: int, device, batch:
     return torch.cat(out)
 
 
-def reconstruction(model, frames: torch.Tensor, device, batch: int = EVAL_BATCH) -> dict:
-    """A VAE's held-out reconstruction of frames (N, T, 1, H, W): `VAELSTM.reconstruction` on `device`."""
-    return model.to(device).reconstruction(frames, batch=batch * 8)
-
-
 def evaluate(preds: torch.Tensor, frames: torch.Tensor, n_observed: int) -> dict:
     """Every Experiment 1 measure of blind predictions preds (N, T-1, 1, H, W) of frames (N, T, 1, H, W)."""
     blind_pred = preds[:, n_observed - 1 :].numpy()  # (N, T - n_observed, 1, H, W)
@@ -113,8 +108,16 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     world, train = datasets.dataset(cfg.world, cfg.data.n_train, cfg.data.seq_len, cfg.seed, cfg.data.world)
     _, test = datasets.dataset(cfg.world, cfg.data.n_test, cfg.data.seq_len, datasets.TEST_SEED, cfg.data.world)
     t_data = time.perf_counter() - t0
-    model = _model(cfg, world, device)
     t1 = time.perf_counter()
+    model, train_logs = train_world_model(cfg, run_dir, world, train, test, device, progress)
+    return _finish(cfg, run_dir, model, test, train_logs, t_data, time.perf_counter() - t1, device)
+
+
+def train_world_model(cfg: RunConfig, run_dir: Path, world, train, test, device, progress: bool):
+    """The run's world model, built from its seed and trained by `fit` in run_dir/world_model: the
+    training curve evaluated on the first test sequences, a stage's goal checked on the run's
+    validation set. Returns (model, fit's logs); the crowding experiment trains the same way."""
+    model = _model(cfg, world, device)
     train_logs = fit(
         model,
         cfg,
@@ -124,7 +127,7 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
         progress=progress,
         validation=datasets.validation_set(cfg.world, cfg.data.seq_len, cfg.seed, cfg.data.world),
     )
-    return _finish(cfg, run_dir, model, test, train_logs, t_data, time.perf_counter() - t1, device)
+    return model, train_logs
 
 
 def _finish(
@@ -148,7 +151,7 @@ def _finish(
         n_observed=np.int64(n_obs),
     )
     if hasattr(model, "encode") and hasattr(model, "decode"):  # a VAE: how sharp its frames are
-        result["vae_reconstruction"] = reconstruction(model, test.frames, device)
+        result["vae_reconstruction"] = model.reconstruction(test.frames, batch=EVAL_BATCH * 8)
     t_eval = time.perf_counter() - t1
     out = {
         **cfg.identity(),
