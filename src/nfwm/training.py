@@ -529,9 +529,9 @@ def _train(
     for si in range(first, len(stages)):
         stage, last_eval = stages[si], None
         params, opt, sampler, step, accum, stage_wall = _begin_stage(model, stage, si, len(frames), cfg, state)
-        resumed_here = state is not None and state["stage_index"] == si
-        target = stage_target(summary, stage, t) if resumed_here else t.steps
-        goals = list(summary["stages"][stage].get("goal", [])) if resumed_here and stage in summary["stages"] else []
+        # A stage the summary has not seen yet runs train.steps with no goal checked so far.
+        target = stage_target(summary, stage, t)
+        goals = list(summary["stages"].get(stage, {}).get("goal", []))
         offset = global_step(summary, stages, si, 0)
         ids = {id(p) for p in params}
         # Freeze what this stage does not train: no gradients are computed for it at all.
