@@ -35,3 +35,20 @@ def test_precision_benchmark_times_each_job_in_both_precisions():
         # Same weights, same batch: the two first losses agree to bfloat16's rounding.
         assert r["first_loss_rel_diff"] < 5e-2, r
     assert isinstance(out["cpu_has_amx"], bool)
+
+
+def test_replay_benchmark_times_each_world_model_in_both_precisions():
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "replay_precision.py"), "--episodes", "4", "--repeat", "1"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT / "bench",
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(proc.stdout)["results"]
+    assert [r["model"] for r in rows] == ["neural_field", "vae_lstm", "conv_lstm"]
+    for r in rows:
+        assert r["episodes_replayed"] == 10  # 4 exploratory, 4 re-drawn balls, 2 ball removed
+        assert r["float32_s"] > 0 and r["bfloat16_s"] > 0
+        assert r["rel_mse_diff"] < 1e-2, r  # the same replay to bfloat16's rounding

@@ -392,6 +392,23 @@ def test_ball_probe_detects_a_predictor_that_ignores_the_ball():
     assert through["final_prob_ratio"] == pytest.approx(1.0)
 
 
+def test_views_in_bfloat16_are_float32_and_close_to_the_float32_views():
+    """The catch predictor's data replays the world model in the training precision: bfloat16
+    autocast changes the reconstructions by rounding only, and they are stored as float32."""
+    world = tiny_world()
+    episodes = catching.exploratory_episodes(world, 6, seed=1, n_observed=N_OBS, s=catching.CatchPredictorSettings())
+    field, *_ = tiny_parts(world)
+    field.eval().requires_grad_(False)
+    exact = catching.views_of(field, episodes, N_OBS, "cpu")
+    rounded = catching.views_of(field, episodes, N_OBS, "cpu", "bfloat16")
+    assert rounded.dtype == exact.dtype == torch.float32 and rounded.shape == exact.shape
+    assert torch.equal(rounded[:, 0], episodes.frames[:, 0])  # v_0 is the real frame in both
+    assert not torch.equal(rounded, exact)  # bfloat16 did run
+    assert ((rounded - exact) ** 2).mean() <= 1e-3 * (exact**2).mean()
+    # The real frames of the physics baseline are the same in any precision.
+    assert torch.equal(catching.views_of(None, episodes, N_OBS, "cpu", "bfloat16"), episodes.frames)
+
+
 def test_action_diversity_is_zero_for_one_stereotyped_motion():
     motors = torch.rand(1, 10, 4).expand(5, 10, 4)
     assert catching.action_diversity(motors, N_OBS) == 0.0

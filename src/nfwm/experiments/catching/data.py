@@ -10,6 +10,7 @@ import torch
 from torch import Tensor
 
 from ... import data as datasets
+from ...precision import autocast
 from ...worlds import Rollout, World, arm
 from ..prediction import EVAL_BATCH
 from .settings import CatchPredictorSettings
@@ -206,15 +207,22 @@ class EpisodeStarts:
 
 
 @torch.no_grad()
-def views_of(world_model, rollout: Rollout, n_observed: int, device) -> Tensor:
-    """(N, T, 1, H, W): v_0 = the real first frame, v_t = the frozen world model's reconstruction
-    of frame t while it replays the rollout (observing its first n_observed frames, its real
-    commands throughout); the real frames themselves when world_model is None."""
+def views_of(world_model, rollout: Rollout, n_observed: int, device, precision: str = "float32") -> Tensor:
+    """(N, T, 1, H, W) float32: v_0 = the real first frame, v_t = the frozen world model's
+    reconstruction of frame t while it replays the rollout (observing its first n_observed frames,
+    its real commands throughout); the real frames themselves when world_model is None.
+
+    precision: "bfloat16" replays under bfloat16 autocast, as the catch predictor's and the
+    policy's training steps run their world model (2.4-3.9x faster on AMX, docs/performance.md);
+    the world model's reported blind MSE replays in float32 (the default)."""
     if world_model is None:
         return rollout.frames
-    out = []
+    device, out = torch.device(device), []
     for i in range(0, len(rollout.frames), EVAL_BATCH):
         f = rollout.frames[i : i + EVAL_BATCH].to(device)  # (b, T, 1, H, W)
-        preds = world_model.rollout(f, rollout.motors[i : i + EVAL_BATCH].to(device), n_observed)  # (b, T-1, 1, H, W)
-        out.append(torch.cat([f[:, :1], preds], dim=1).cpu())
+        with autocast(device, precision):
+            preds = world_model.rollout(
+                f, rollout.motors[i : i + EVAL_BATCH].to(device), n_observed
+            )  # (b, T-1, 1, H, W)
+        out.append(torch.cat([f[:, :1], preds.float()], dim=1).cpu())
     return torch.cat(out)

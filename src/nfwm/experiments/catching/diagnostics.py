@@ -20,7 +20,13 @@ def blind_mse(world_model, rollout: Rollout, n_observed: int, device) -> float:
 
 @torch.no_grad()
 def ball_probe(
-    predictor: CatchPredictor, world: World, world_model, episodes: Rollout, n_observed: int, device
+    predictor: CatchPredictor,
+    world: World,
+    world_model,
+    episodes: Rollout,
+    n_observed: int,
+    device,
+    precision: str = "float32",
 ) -> dict:
     """What the frozen predictor says of the same arm motion with and without the ball.
 
@@ -28,11 +34,12 @@ def ball_probe(
     for a predictor of real frames) turns both versions into the views the predictor reads.
     A predictor fit to train a policy scores the ball-removed motion near 0 (no catch is
     possible); one that scores it like the real motion has learned the style of motion, not
-    the catch, and a policy trained on it need not go near the ball."""
+    the catch, and a policy trained on it need not go near the ball. The world model replays in
+    `precision`, as it made the views the predictor was trained on (`views_of`)."""
     removed = without_ball(world, episodes.to("cpu"))
     out = {}
     for key, rollout in (("with_ball", episodes), ("without_ball", removed)):
-        views = views_of(world_model, rollout, n_observed, device)
+        views = views_of(world_model, rollout, n_observed, device, precision)
         prob = torch.cat(
             [
                 torch.sigmoid(predictor(views[i : i + EVAL_BATCH].to(device))).cpu()

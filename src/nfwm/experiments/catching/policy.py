@@ -12,6 +12,7 @@ from ...config import RunConfig, config_hash
 from ...io import read_jsonl
 from ...models import count_parameters
 from ...models.policy import Policy, PolicyController, PolicyTrainer
+from ...precision import autocast, resolve_precision
 from ...training import derive_seed
 from ...worlds import arm
 from .data import EVAL_BATCH, EpisodeStarts, catch_rate, deploy, episode_starts, hold_command, starts_of
@@ -51,18 +52,22 @@ def policy_config(
 
 
 @torch.no_grad()
-def imagined_catch_prob(trainer: PolicyTrainer, starts: EpisodeStarts, n_observed: int, device) -> float:
+def imagined_catch_prob(
+    trainer: PolicyTrainer, starts: EpisodeStarts, n_observed: int, device, precision: str = "float32"
+) -> float:
     """Mean over imagined episodes from `starts` of what the frozen scorer expects at the end: the
-    predicted P(caught by the last step), or the soft catch score for the "soft_catch" scorer."""
-    total = 0.0
+    predicted P(caught by the last step), or the soft catch score for the "soft_catch" scorer;
+    imagined in `precision`, as the policy's training steps imagine them."""
+    total, device = 0.0, torch.device(device)
     for i in range(0, len(starts.frames), EVAL_BATCH):
-        out = trainer.rollout(
-            starts.frames[i : i + EVAL_BATCH].to(device), starts.states[i : i + EVAL_BATCH].to(device), n_observed
-        )
-        if trainer.scorer == "soft_catch":
-            final = trainer.soft_catch_fn(out["states"])  # (b,)
-        else:
-            final = torch.sigmoid(trainer.catch_predictor(out["views"])[:, -1])  # (b,)
+        with autocast(device, precision):
+            out = trainer.rollout(
+                starts.frames[i : i + EVAL_BATCH].to(device), starts.states[i : i + EVAL_BATCH].to(device), n_observed
+            )
+            if trainer.scorer == "soft_catch":
+                final = trainer.soft_catch_fn(out["states"])  # (b,)
+            else:
+                final = torch.sigmoid(trainer.catch_predictor(out["views"])[:, -1])  # (b,)
         total += float(final.float().sum())
     return total / len(starts.frames)
 
@@ -75,6 +80,7 @@ def policy_stage(
     held-out training-distribution starts is highest, judged by the frozen simulator and scorer
     alone (never by a real outcome). Returns (its trainer, its directory, a summary per restart)."""
     n_obs, T, hold = cfg.data.n_observed, world.params.episode_steps, hold_command(world.params)
+    precision = resolve_precision(po_cfg.train.precision, torch.device(device))  # the training steps'
     start_views = starts_of(world, starts, n_obs)
     select = episode_starts(world, ps.selection_starts, derive_seed(cfg.seed, "policy_select"), n_obs)
 
@@ -85,7 +91,7 @@ def policy_stage(
         controller = PolicyController(m.policy, hold.to(device), n_obs)
         return {
             "real_catch_rate": catch_rate(deploy(world, controller, starts)),
-            "imagined_catch_prob": imagined_catch_prob(m, start_views, n_obs, device),
+            "imagined_catch_prob": imagined_catch_prob(m, start_views, n_obs, device, precision),
         }
 
     best, summaries = None, []
@@ -120,7 +126,7 @@ def policy_stage(
             progress,
         )
         trainer.eval()
-        value = imagined_catch_prob(trainer, select, n_obs, device)
+        value = imagined_catch_prob(trainer, select, n_obs, device, precision)
         summaries.append({"dir": stage_dir.name, "selection_value": value, "initial": initial, "train": log})
         if best is None or value > summaries[best[0]]["selection_value"]:
             best = (r, trainer, stage_dir)

@@ -15,6 +15,7 @@ from ...config import RunConfig, config_hash
 from ...io import atomic_write_json
 from ...models import count_parameters
 from ...models.catch_predictor import CatchPredictor
+from ...precision import resolve_precision
 from ...training import derive_seed
 from . import diagnostics
 from .data import (
@@ -114,8 +115,10 @@ def catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, dev
     those that pass the probe (else among all). Only the held-out exploratory episodes decide: data
     recorded before any policy learns."""
     n_obs, physics = cfg.data.n_observed, world_model is None
+    # The world model replays in the precision the stage trains in: its views are training data.
+    precision = resolve_precision(cp_cfg.train.precision, torch.device(device))
     (test, test_views), t_test = timed(
-        lambda: _labelled(world, cs.n_test_episodes, CATCH_TEST_SEED, n_obs, cs, world_model, device)
+        lambda: _labelled(world, cs.n_test_episodes, CATCH_TEST_SEED, n_obs, cs, world_model, device, precision)
     )
     test_caught = test.caught.float()
     test_targets = catch_targets(world, test, cs.target, cs.target_sigma_m, cs.target_catch_weight)
@@ -124,7 +127,7 @@ def catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, dev
     def train_data() -> LabelledViews:
         if "data" not in built:  # built once, for every attempt that trains
             rollout = predictor_episodes(world, cs.n_episodes, derive_seed(cfg.seed, "catch_episodes"), n_obs, cs)
-            views = views_of(world_model, rollout, n_obs, device)
+            views = views_of(world_model, rollout, n_obs, device, precision)
             # Kept beside the checkpoint: a resumed run reports it without rebuilding the data.
             atomic_write_json(cp_dir / "data.json", _data_summary(world, rollout, cs))
             built["data"] = LabelledViews(
@@ -145,7 +148,7 @@ def catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, dev
         log = run_stage(predictor, acfg, adir, train_data, device, held_out, progress)
         predictor.eval().requires_grad_(False)
         test_metrics = held_out(predictor)
-        probe = diagnostics.ball_probe(predictor, world, world_model, test, n_obs, device)
+        probe = diagnostics.ball_probe(predictor, world, world_model, test, n_obs, device, precision)
         # An AUC is undefined when the held-out episodes hold one class only: nothing to judge by.
         judged = math.isfinite(test_metrics["final_auc"])
         auc_value = test_metrics["final_auc"] if judged else -math.inf
@@ -179,6 +182,6 @@ def catch_predictor_stage(cfg, cp_cfg, cs, world, world_model, cp_dir: Path, dev
     return predictor, out, t_test, time.perf_counter() - t0
 
 
-def _labelled(world, n, seed, n_obs, cs, world_model, device):
+def _labelled(world, n, seed, n_obs, cs, world_model, device, precision):
     rollout = exploratory_episodes(world, n, seed, n_obs, cs)
-    return rollout, views_of(world_model, rollout, n_obs, device)
+    return rollout, views_of(world_model, rollout, n_obs, device, precision)
