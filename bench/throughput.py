@@ -37,6 +37,16 @@ choice the model keeps, its speed-up is the variant's time over eager's:
 
 --threads sets torch's thread count (CPU; default 1 2); --amp runs the step under bfloat16
 autocast; CUDA is synchronised around every step. Prints one JSON object.
+
+`gflop_per_step_counted` beside the analytic count is what `torch.utils.flop_counter` counts
+in one eager step (convolutions and matmuls, forward and backward): a check of the formulas.
+
+--jobs times the other training steps of `make reproduce` the same way (bench/precision.py's
+jobs at the quick preset's sizes: the catch predictor, the policy through the physics simulator
+or a frozen world model and catch predictor): forward and backward of the stage's loss, the
+frozen modules frozen as `fit` freezes them, FLOPs counted by `torch.utils.flop_counter` (no
+analytic count: the policy's backward runs through the frozen modules for input gradients
+only), with the same matmul reference, in `other_steps`.
 """
 
 from __future__ import annotations
@@ -51,6 +61,7 @@ import types
 
 import torch
 from torch.nn import functional as F
+from torch.utils.flop_counter import FlopCounterMode
 
 from _common import cpu_model, sync
 from nfwm.config import resolve
@@ -58,6 +69,7 @@ from nfwm.data import generate
 from nfwm.models import build_model, count_parameters
 from nfwm.models.neural_field import state_memory_format
 from nfwm.worlds import make_world
+from precision import JOBS, build_job
 
 # name -> (preset, experiment, world, batch, frames); batch or frames None: the preset's.
 CONFIGS = {
@@ -184,6 +196,64 @@ class Case:
         return time.perf_counter() - t0
 
 
+def counted_flops(step) -> int:
+    """FLOPs torch.utils.flop_counter counts in one call of step() (forward and backward)."""
+    with FlopCounterMode(display=False) as counter:
+        step()
+    return int(counter.get_total_flops())
+
+
+class JobCase:
+    """Another training step of make reproduce (a bench/precision.py job): forward and backward of
+    its one stage's loss, what the stage does not train frozen, as fit freezes it."""
+
+    def __init__(self, job: str, device: torch.device, amp: bool):
+        self.device, self.amp = device, amp
+        self.model, self.batch, _ = build_job(job, device)
+        (self.stage,) = self.model.stages()
+        trained = {id(p) for p in self.model.stage_parameters(self.stage)}
+        for p in self.model.parameters():
+            p.requires_grad_(id(p) in trained)
+
+    def step(self) -> None:
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp):
+            loss, _ = self.model.stage_loss(self.stage, *self.batch)
+        self.model.zero_grad(set_to_none=True)
+        loss.backward()
+
+    def timed_step(self) -> float:
+        sync(self.device)
+        t0 = time.perf_counter()
+        self.step()
+        sync(self.device)
+        return time.perf_counter() - t0
+
+
+def run_jobs(jobs: list[str], threads: int, repeat: int, device, amp: bool, reference_gflops: float, reference):
+    """The other jobs' steps at one thread count, interleaved, against the best matmul reference."""
+    torch.set_num_threads(threads)
+    cases = {j: JobCase(j, device, amp) for j in jobs}
+    flops = {j: counted_flops(c.step) for j, c in cases.items()}  # also the warm-up
+    times = {j: math.inf for j in jobs}
+    for _ in range(max(1, repeat)):
+        for j, c in cases.items():
+            times[j] = min(times[j], c.timed_step())
+        reference_gflops = max(reference_gflops, reference())
+    return [
+        {
+            "job": j,
+            "stage": cases[j].stage,
+            "threads": threads,
+            "seconds_per_step": round(times[j], 4),
+            "gflop_per_step_counted": round(flops[j] / 1e9, 3),
+            "gflops": round(flops[j] / times[j] / 1e9, 2),
+            "ratio_to_matmul": round(flops[j] / times[j] / 1e9 / reference_gflops, 3),
+            "matmul_reference_gflops": round(reference_gflops, 1),
+        }
+        for j in jobs
+    ]
+
+
 def lateral_conv_rate(spec: dict, repeat: int, device: torch.device, amp: bool) -> dict:
     """Forward of the lateral convolution alone, S times on a (B, C, H, W) map, under no_grad."""
     B, T = spec["frames"].shape[:2]
@@ -306,6 +376,7 @@ def describe(name: str, spec: dict) -> dict:
     n_params = count_parameters(
         build_model("neural_field", frame_shape=spec["frame_shape"], motor_dim=spec["motor_dim"], **kw)
     )
+    counted = counted_flops(Case(name, "eager", spec, torch.device("cpu"), False).step)
     return {
         "config": name,
         "frame": [H, W],
@@ -317,6 +388,7 @@ def describe(name: str, spec: dict) -> dict:
         "n_observed": spec["n_observed"],
         "gflop_forward": round(flops["forward"] / 1e9, 3),
         "gflop_per_step": round(flops["step"] / 1e9, 3),
+        "gflop_per_step_counted": round(counted / 1e9, 3),
         "lateral_share": round(3 * flops["lateral"] / flops["step"], 4),
     }
 
@@ -376,6 +448,13 @@ def main() -> None:
         help="which fields (default: ballistic arm_quick, plus arm_paper with --paper)",
     )
     parser.add_argument("--matmul-n", type=int, default=0, help="matmul side (0: 2048 on the CPU, 8192 on CUDA)")
+    parser.add_argument(
+        "--jobs",
+        nargs="*",
+        default=[],
+        choices=[j for j in JOBS if j == "catch_predictor" or j.startswith("policy/")],
+        help="also these other training steps (bench/precision.py's jobs), in other_steps",
+    )
     args = parser.parse_args()
     if args.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda but torch sees no CUDA device")
@@ -427,6 +506,15 @@ def main() -> None:
             result["matmul_reference_gflops"][str(row["threads"])] = round(used, 1)
         result["speedups"] = summarise(result)
         results.append(result)
+    other = []
+    for row in matmul if args.jobs else []:
+        dtype = torch.bfloat16 if ref_key == "bf16_gflops" else torch.float32
+
+        def reference():
+            torch.set_num_threads(row["threads"])
+            return matmul_rate(n, 1, device, dtype=dtype, tf32=ref_key == "tf32_gflops")
+
+        other += run_jobs(args.jobs, row["threads"], args.repeat, device, args.amp, row[ref_key], reference)
     out = {
         "benchmark": "throughput",
         "torch": torch.__version__,
@@ -440,6 +528,7 @@ def main() -> None:
         "matmul_reference": ref_key,
         "matmul": matmul,
         "results": results,
+        "other_steps": other,
     }
     if device.type == "cuda":
         out["gpu"] = torch.cuda.get_device_name(device)
