@@ -148,7 +148,18 @@ def _euler_full_update(model, h, drive_in, motor):
     return h
 
 
-class Case:
+class TimedStep:
+    """A training step to time: step() runs it on self.device."""
+
+    def timed_step(self) -> float:
+        sync(self.device)
+        t0 = time.perf_counter()
+        self.step()
+        sync(self.device)
+        return time.perf_counter() - t0
+
+
+class Case(TimedStep):
     """One neural field, its batch and one way of running its training step."""
 
     def __init__(self, name: str, variant: str, spec: dict, device: torch.device, amp: bool):
@@ -188,13 +199,6 @@ class Case:
         loss.backward()
         self.loss = float(loss.detach())
 
-    def timed_step(self) -> float:
-        sync(self.device)
-        t0 = time.perf_counter()
-        self.step()
-        sync(self.device)
-        return time.perf_counter() - t0
-
 
 def counted_flops(step) -> int:
     """FLOPs torch.utils.flop_counter counts in one call of step() (forward and backward)."""
@@ -203,7 +207,7 @@ def counted_flops(step) -> int:
     return int(counter.get_total_flops())
 
 
-class JobCase:
+class JobCase(TimedStep):
     """Another training step of make reproduce (a bench/precision.py job): forward and backward of
     its one stage's loss, what the stage does not train frozen, as fit freezes it."""
 
@@ -220,13 +224,6 @@ class JobCase:
             loss, _ = self.model.stage_loss(self.stage, *self.batch)
         self.model.zero_grad(set_to_none=True)
         loss.backward()
-
-    def timed_step(self) -> float:
-        sync(self.device)
-        t0 = time.perf_counter()
-        self.step()
-        sync(self.device)
-        return time.perf_counter() - t0
 
 
 def run_jobs(jobs: list[str], threads: int, repeat: int, device, amp: bool, reference_gflops: float, reference):
