@@ -299,7 +299,7 @@ def references(cfg, one_ball_runs: dict[str, dict[int, object]], notes: list[str
     torch.manual_seed(0)
     models = {"pretrained_ballistic": ("pretrained ballistic field (one ball)", {0: "ballistic"})}
     for m, dirs in one_ball_runs.items():
-        models[f"one_ball_{m}"] = (f"Exp. 1 {m.replace('_', ' ')} (one ball)", dirs)
+        models[f"one_ball_{m}"] = (f"Exp. 1 {LABELS.get(m, m)} (one ball)", dirs)
     for key, (label, sources) in models.items():
         per_seed = {}
         for seed, source in sorted(sources.items()):

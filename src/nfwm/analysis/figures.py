@@ -511,6 +511,10 @@ def fig_crowding(runs_dir, out_dir, notes: list | None = None, crowding: dict | 
         ax.set_xticks(x, labels, fontsize=6, rotation=30)
         ax.set_xlabel("minimum centre distance, px")
         ax.set_title(title, fontsize=9)
+    # A log axis: a one-ball model's error can be several times the empty frame's, the trained
+    # models' a fraction of it (the true frames' floor, 0, is not drawn there).
+    axes[0].set_yscale("log")
+    axes[0].set_title("blind MSE / empty frame's (log)", fontsize=9)
     axes[0].legend(fontsize=5, frameon=False)
     return save(fig, out_dir, "crowding")
 
