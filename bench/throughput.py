@@ -484,19 +484,23 @@ def main() -> None:
     else:
         ref_key = "fp32_gflops"
 
+    def reference(row: dict):
+        """One matmul at the reference precision on row's thread count, timed beside the steps."""
+        dtype = torch.bfloat16 if ref_key == "bf16_gflops" else torch.float32
+
+        def rate() -> float:
+            torch.set_num_threads(row["threads"])
+            return matmul_rate(n, 1, device, dtype=dtype, tf32=ref_key == "tf32_gflops")
+
+        return rate
+
     results = []
     for name in configs:
         spec = make_spec(name, args.paper_batch)
         result = {**describe(name, spec), "runs": [], "lateral_conv_forward": [], "matmul_reference_gflops": {}}
         for row in matmul:
-            dtype = torch.bfloat16 if ref_key == "bf16_gflops" else torch.float32
-
-            def reference():
-                torch.set_num_threads(row["threads"])
-                return matmul_rate(n, 1, device, dtype=dtype, tf32=ref_key == "tf32_gflops")
-
             runs, conv, used = run_config(
-                name, spec, variants, row["threads"], args.repeat, device, args.amp, row[ref_key], reference
+                name, spec, variants, row["threads"], args.repeat, device, args.amp, row[ref_key], reference(row)
             )
             result["runs"] += runs
             result["lateral_conv_forward"].append(conv)
@@ -505,13 +509,7 @@ def main() -> None:
         results.append(result)
     other = []
     for row in matmul if args.jobs else []:
-        dtype = torch.bfloat16 if ref_key == "bf16_gflops" else torch.float32
-
-        def reference():
-            torch.set_num_threads(row["threads"])
-            return matmul_rate(n, 1, device, dtype=dtype, tf32=ref_key == "tf32_gflops")
-
-        other += run_jobs(args.jobs, row["threads"], args.repeat, device, args.amp, row[ref_key], reference)
+        other += run_jobs(args.jobs, row["threads"], args.repeat, device, args.amp, row[ref_key], reference(row))
     out = {
         "benchmark": "throughput",
         "torch": torch.__version__,

@@ -17,6 +17,9 @@ the convention of the worlds' `positions`.
 
 from __future__ import annotations
 
+import warnings
+from contextlib import contextmanager
+
 import numpy as np
 
 TELEPORT_THRESHOLD_PX = 3.0
@@ -203,16 +206,10 @@ def overall_selectivity(per_channel) -> float:
     return float(np.mean(as_numpy(per_channel).astype(np.float64)))
 
 
-class quiet_all_nan:
+@contextmanager
+def quiet_all_nan():
     """Silence numpy's all-NaN slice warnings inside the block: a median or percentile over no
     finite value (an empty bin, a step no seed logged) stays NaN, as it should."""
-
-    def __enter__(self):
-        import warnings
-
-        self._w = warnings.catch_warnings()
-        self._w.__enter__()
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-
-    def __exit__(self, *exc):
-        self._w.__exit__(*exc)
+        yield

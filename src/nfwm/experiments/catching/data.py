@@ -213,7 +213,7 @@ def views_of(world_model, rollout: Rollout, n_observed: int, device, precision: 
     its real commands throughout); the real frames themselves when world_model is None.
 
     precision: "bfloat16" replays under bfloat16 autocast, as the catch predictor's and the
-    policy's training steps run their world model (2.4-3.9x faster on AMX, docs/performance.md);
+    policy's training steps run their world model (faster on AMX: docs/performance.md);
     the world model's reported blind MSE replays in float32 (the default)."""
     if world_model is None:
         return rollout.frames
