@@ -399,3 +399,30 @@ def test_bad_hyperparameters_raise_value_error():
         NeuralField(frame_shape=(3, 32, 32))
     with pytest.raises(ValueError, match="too small"):
         VAELSTM(frame_shape=(1, 4, 4))
+
+
+def test_frame_encoder_channels_last_filters_compute_the_contiguous_function():
+    """The encoder keeps its filters channels-last (a faster oneDNN kernel on the CPU): the same
+    function and gradients as contiguous filters, and a state_dict that loads either way."""
+    from nfwm.models.catch_predictor import CatchPredictor
+
+    torch.manual_seed(0)
+    fast = CatchPredictor((1, 23, 60))
+    assert all(
+        m.weight.is_contiguous(memory_format=torch.channels_last)
+        for m in fast.encoder.convs
+        if isinstance(m, torch.nn.Conv2d)
+    )
+    plain = CatchPredictor((1, 23, 60))
+    plain.load_state_dict(fast.state_dict())
+    plain.encoder.convs.to(memory_format=torch.contiguous_format)
+    frames = torch.rand(3, 5, 1, 23, 60)  # (B, T, 1, H, W)
+    labels = (torch.rand(3, 5) > 0.5).float()
+    for m in (fast, plain):
+        m.stage_loss("catch", frames, labels)[0].backward()
+    torch.testing.assert_close(fast(frames), plain(frames), rtol=1e-5, atol=1e-6)
+    for a, b in zip(fast.parameters(), plain.parameters()):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-4, atol=1e-6)
+    again = CatchPredictor((1, 23, 60))
+    again.load_state_dict(plain.state_dict())  # contiguous tensors into channels-last filters
+    torch.testing.assert_close(again(frames), fast(frames))

@@ -56,7 +56,9 @@ class FrameEncoder(nn.Module):
             layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), self._activation()]
             c_in, h, w = c, (h - 1) // 2 + 1, (w - 1) // 2 + 1
         self.frame_shape = frame_shape
-        self.convs = nn.Sequential(*layers)
+        # Filters in channels-last layout: oneDNN then takes its NHWC kernels, which run this
+        # stack's training step faster on the CPU (docs/performance.md); the function is the same.
+        self.convs = nn.Sequential(*layers).to(memory_format=torch.channels_last)
         self.dense = nn.Linear(c_in * h * w, feature_dim)
 
     def _activation(self) -> nn.Module:
