@@ -318,3 +318,20 @@ def test_a_preset_with_more_warmup_than_steps_is_refused(tmp_path):
     path.write_text("[prediction.train]\nsteps = 5\nwarmup_steps = 10\n")
     msg = one_line_error(C.resolve, path, "prediction", "ballistic", "neural_field")
     assert msg.startswith("train.warmup_steps=10 is out of range")
+
+
+def test_paper_preset_takes_the_quick_presets_experiment_2_recipe():
+    """The paper leaves the catch predictor's and the policy's training open: the paper preset
+    trains them with the recipe chosen on the quick preset's validation episodes, not with the
+    package defaults (the first recipe, whose policies went blind)."""
+    from nfwm.experiments.catching import settings
+
+    for model in ("neural_field", "vae_lstm", "physics"):
+        q = C.resolve("quick", "catching", "arm", model)
+        paper = C.resolve("paper", "catching", "arm", model)
+        sq, sp = settings(q), settings(paper)
+        assert sp.catch_predictor == sq.catch_predictor, model
+        assert sp.policy == sq.policy, model
+        assert paper.data.world["soft_catch_sigma_m"] == q.data.world["soft_catch_sigma_m"] == 0.3
+        assert paper.data.world.get("height") is None  # the paper's 120 x 45 arm (the world's defaults)
+    assert settings(C.resolve("paper", "catching", "arm", "physics")).policy.frame_skip is True
