@@ -426,3 +426,34 @@ def test_frame_encoder_channels_last_filters_compute_the_contiguous_function():
     again = CatchPredictor((1, 23, 60))
     again.load_state_dict(plain.state_dict())  # contiguous tensors into channels-last filters
     torch.testing.assert_close(again(frames), fast(frames))
+
+
+def test_vae_channels_last_filters_compute_the_contiguous_function():
+    """The VAE's encoder and decoder keep their filters channels-last (faster oneDNN kernels on
+    the CPU): both stages' losses and gradients are those of contiguous filters, and a state_dict
+    written with either layout loads into the other."""
+    torch.manual_seed(0)
+    fast = VAELSTM(frame_shape=(1, 23, 60), motor_dim=2, latent_dim=8, hidden_dim=16)
+    layers = [*fast.encoder.convs, *fast.decoder.deconvs]
+    convs = [m for m in layers if isinstance(m, (torch.nn.Conv2d, torch.nn.ConvTranspose2d))]
+    assert len(convs) == 6
+    assert all(m.weight.is_contiguous(memory_format=torch.channels_last) for m in convs)
+    plain = VAELSTM(frame_shape=(1, 23, 60), motor_dim=2, latent_dim=8, hidden_dim=16)
+    plain.load_state_dict(fast.state_dict())
+    plain.encoder.convs.to(memory_format=torch.contiguous_format)
+    plain.decoder.deconvs.to(memory_format=torch.contiguous_format)
+    assert not plain.decoder.deconvs[0].weight.is_contiguous(memory_format=torch.channels_last)
+    frames, motors = torch.rand(3, 6, 1, 23, 60), torch.rand(3, 6, 2)  # (B, T, 1, H, W), (B, T, M)
+    for stage in fast.stages():
+        for m in (fast, plain):
+            m.zero_grad(set_to_none=True)
+            torch.manual_seed(1)  # the VAE stage samples frames and the posterior
+            m.stage_loss(stage, frames, motors, 3)[0].backward()
+        for a, b in zip(fast.parameters(), plain.parameters()):
+            if a.grad is not None:
+                torch.testing.assert_close(a.grad, b.grad, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(fast.rollout(frames, motors, 3), plain.rollout(frames, motors, 3), rtol=1e-5, atol=1e-6)
+    again = VAELSTM(frame_shape=(1, 23, 60), motor_dim=2, latent_dim=8, hidden_dim=16)
+    again.load_state_dict(plain.state_dict())  # contiguous tensors into channels-last filters
+    assert again.decoder.deconvs[0].weight.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(again.rollout(frames, motors, 3), fast.rollout(frames, motors, 3))

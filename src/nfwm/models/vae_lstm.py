@@ -54,7 +54,10 @@ class Encoder(nn.Module):
         for c in CONV_CHANNELS:
             layers += [nn.Conv2d(c_in, c, 4, stride=2, padding=1), nn.ReLU()]
             c_in = c
-        self.convs = nn.Sequential(*layers)
+        # Filters in channels-last layout, as the frame encoder's (nfwm.models.catch_predictor):
+        # oneDNN's NHWC kernels run the VAE's training steps faster on the CPU
+        # (docs/performance.md); the function is the same.
+        self.convs = nn.Sequential(*layers).to(memory_format=torch.channels_last)
         self.sizes = [tuple(frame_shape[1:])]  # (H, W) before each conv, then the final one
         for _ in CONV_CHANNELS:
             h, w = self.sizes[-1]
@@ -79,7 +82,8 @@ class Decoder(nn.Module):
         self.sizes = encoder.sizes
         self.fc = nn.Linear(latent_dim, encoder.flat)
         chans = list(CONV_CHANNELS[::-1]) + [1]  # 144 -> 64 -> 32 -> 1
-        self.deconvs = nn.ModuleList(nn.ConvTranspose2d(a, b, 4, stride=2, padding=1) for a, b in zip(chans, chans[1:]))
+        deconvs = (nn.ConvTranspose2d(a, b, 4, stride=2, padding=1) for a, b in zip(chans, chans[1:]))
+        self.deconvs = nn.ModuleList(deconvs).to(memory_format=torch.channels_last)  # as the encoder's
 
     def forward(self, z: Tensor) -> Tensor:
         h, w = self.sizes[-1]
