@@ -18,7 +18,7 @@ from nfwm.config import resolve
 from nfwm.data import EVAL_EPISODES_SEED
 from nfwm.experiments import catching
 from nfwm.experiments.catching import stages
-from nfwm.io import NfwmError
+from nfwm.io import NfwmError, read_jsonl
 from nfwm.models import build_model
 from nfwm.models.catch_predictor import CatchPredictor
 from nfwm.models.policy import PhysicsSimulator, Policy, PolicyController, PolicyTrainer, WorldModelSimulator, imagine
@@ -98,6 +98,22 @@ def test_policy_training_never_updates_the_world_model_or_the_catch_predictor(tm
     assert any(not torch.equal(v, policy.state_dict()[k]) for k, v in before_policy.items())  # the policy did learn
     # The checkpoint holds the policy only.
     assert set(trainer.state_dict()) == {f"policy.{k}" for k in policy.state_dict()}
+
+
+def test_the_policy_weights_do_not_depend_on_how_often_its_real_catch_rate_is_measured(tmp_path):
+    """extra.policy.eval_every only samples the diagnostic curve: deploying the policy in the real
+    simulator during training draws no randomness and changes no weight."""
+    from nfwm import checkpoint
+
+    weights = []
+    for every in (1, 3):
+        cfg = tiny_config("neural_field", [f"extra.policy.eval_every={every}", "extra.policy.steps=6"])
+        catching.run(cfg, tmp_path / str(every), progress=False)
+        weights.append(checkpoint.read(tmp_path / str(every) / "policy" / "checkpoint.pt")["model_state"])
+        curve = [r for r in read_jsonl(tmp_path / str(every) / "policy" / "metrics.jsonl") if "eval" in r]
+        assert [r["step"] for r in curve] == list(range(every, 7, every))
+    assert weights[0].keys() == weights[1].keys()
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
 
 
 def test_policy_gradient_is_nonzero_and_flows_through_the_world_model():
