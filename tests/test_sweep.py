@@ -193,6 +193,21 @@ def test_the_quick_grid_runs_the_baselines_beyond_the_paper():
     assert {s.seed for s in sweep.grid(quick, seeds=10)} == set(range(10))
 
 
+def test_the_queue_runs_catching_first_and_the_runs_that_take_a_shared_stage_last():
+    from nfwm.sweep.reproduce import _run_order
+
+    specs = sweep.grid(load_preset("quick"))
+    queue = sorted(specs, key=_run_order)
+    kinds = [s.experiment for s in queue]
+    assert kinds[: kinds.count("catching")] == ["catching"] * kinds.count("catching")
+    pixel = [s for s in specs if s.model == "vae_lstm_pixel"]
+    assert len(pixel) == 3 and queue[-3:] == pixel
+    # The rest keep the grid's order (a stable sort).
+    assert [s for s in queue if s.experiment != "catching" and s not in pixel] == [
+        s for s in specs if s.experiment != "catching" and s not in pixel
+    ]
+
+
 def test_make_reproduce_passes_seeds_through():
     import shutil
 

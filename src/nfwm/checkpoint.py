@@ -93,6 +93,11 @@ def read(path: str | Path, advice: str = WHAT_TO_DO) -> dict:
         raise NfwmError(f"no checkpoint {path}: pass the path of an existing checkpoint file") from None
     except OSError as exc:
         raise NfwmError(f"checkpoint {path} cannot be read ({exc.strerror}): {advice}") from None
+    return parse(data, path, advice)
+
+
+def parse(data: bytes, path: str | Path, advice: str = WHAT_TO_DO) -> dict:
+    """The verified payload of a checkpoint file's bytes `data` (`path` names them in errors)."""
     first, _, rest = data.partition(b"\n")
     digest, _, body = rest.partition(b"\n")
     parts = first.split(b" ")

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import hashlib
 import math
 import random
@@ -47,6 +48,7 @@ import torch
 from tqdm import tqdm
 
 from . import checkpoint
+from . import stage_cache as stage_cache_mod
 from .config import RunConfig, TrainConfig, config_hash, from_dict, save_config, to_dict
 from .io import NfwmError, append_jsonl, file_lock
 from .precision import autocast, cpu_has_amx, resolve_device, resolve_precision  # noqa: F401 (the training API)
@@ -279,12 +281,17 @@ def fit(
     eval_fn: EvalFn | None = None,
     progress: bool = True,
     validation=None,
+    stage_cache: str | Path | None = None,
 ) -> dict:
     """Train every stage of `model` (resuming from run_dir/checkpoint.pt); returns the final logs.
 
     validation: held-out frames (N, T, 1, H, W), or a Rollout, on which a stage's goal
     (`model.stage_goal`) is checked at the end of its steps; a stage short of its goal trains
     train.goal_extend_steps more, up to train.goal_max_extensions times. None: no goal is checked.
+    stage_cache: a folder of trained first stages (`nfwm.stage_cache`): a model that shares its
+    first stage with other models (`model.shared_stage`) keeps it there at the end of that stage,
+    and a fresh run starts from a matching one instead of training it (its summary then names
+    the entry under "shared"). None: neither.
 
     Returns {"stages": {stage: {"final_loss", "steps", "target_steps", "wall_s", "eval", "goal"}},
     "wall_s", "resumed", "complete": True, "eval": the last evaluation or None}; "goal" lists every
@@ -314,6 +321,15 @@ def fit(
         if ckpt_path.exists():
             state = checkpoint.read(ckpt_path)
             checkpoint.check_compatible(state, ckpt_path, config=cfg_dict, config_hash=cfg_hash, **identity)
+        share, shared_lines = None, None
+        if stage_cache is not None and len(stages) > 1:
+            key = stage_cache_mod.key(model, cfg_dict, stages[0], frames, motors, validation, device)
+            if key is not None:
+                share = functools.partial(stage_cache_mod.store, stage_cache, key, ckpt_path, metrics_path)
+                found = stage_cache_mod.load(stage_cache, key) if state is None else None
+                if found is not None:
+                    state, shared_lines, entry = found
+                    state["summary"]["stages"][stages[0]]["shared"] = entry.name
         model.to(device)
         if state is not None:
             model.load_state_dict(state["model_state"])
@@ -326,6 +342,11 @@ def fit(
             metrics_path.unlink(missing_ok=True)  # lines of a run killed before its first checkpoint
         save_config(cfg, run_dir / CONFIG)
         board = _tensorboard(stack, writer_class, run_dir, state, stages) if t.tensorboard else None
+        log = MetricsLog(metrics_path, board)
+        if shared_lines is not None:  # the shared first stage's lines, as if this run had trained it
+            metrics_path.unlink(missing_ok=True)
+            for record in shared_lines:
+                log.write(record)
         frames = frames.to(device)  # (N, T, C, H, W)
         motors = None if motors is None else motors.to(device)  # (N, T, M)
         motor_dim = 0 if motors is None else motors.shape[-1]
@@ -344,8 +365,9 @@ def fit(
                 validation,
                 progress,
                 ckpt_path,
-                MetricsLog(metrics_path, board),
+                log,
                 writer,
+                share,
             )
             if guard.pending is not None:  # arrived after the last step: the checkpoint is complete
                 raise TrainingInterrupted(guard.pending, ckpt_path, stages[-1], summary["stages"][stages[-1]]["steps"])
@@ -514,7 +536,21 @@ def _goal_check(model, stage: str, step: int, validation, t: TrainConfig, target
 
 
 def _train(
-    model, cfg, stages, frames, motors, device, state, guard, eval_fn, validation, progress, ckpt_path, log, writer
+    model,
+    cfg,
+    stages,
+    frames,
+    motors,
+    device,
+    state,
+    guard,
+    eval_fn,
+    validation,
+    progress,
+    ckpt_path,
+    log,
+    writer,
+    share,
 ) -> dict:
     t, n_obs = cfg.train, cfg.data.n_observed
     summary = dict(state["summary"]) if state else {"stages": {}, "wall_s": 0.0, "complete": False, "eval": None}
@@ -595,6 +631,8 @@ def _train(
                         summary.update(wall_s=wall, complete=complete, eval=last_eval or summary["eval"])
                     writer.save(model, opt, sampler, accum, si, stage, step, complete, wall, stage_wall, summary)
                     saved_at = (stage, step)
+                    if share is not None and si == 0 and step == target:
+                        share()  # the end of a first stage that other models train the same way
                     if guard.pending is not None and not complete:
                         raise TrainingInterrupted(guard.pending, ckpt_path, stage, step)
         finally:

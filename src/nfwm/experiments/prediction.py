@@ -116,7 +116,8 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
 def train_world_model(cfg: RunConfig, run_dir: Path, world, train, test, device, progress: bool):
     """The run's world model, built from its seed and trained by `fit` in run_dir/world_model: the
     training curve evaluated on the first test sequences, a stage's goal checked on the run's
-    validation set. Returns (model, fit's logs); the crowding experiment trains the same way."""
+    validation set, a first stage shared with other models kept in (and taken from) the stage cache
+    (`nfwm.stage_cache`). Returns (model, fit's logs); the crowding experiment trains the same way."""
     model = _model(cfg, world, device)
     train_logs = fit(
         model,
@@ -126,6 +127,8 @@ def train_world_model(cfg: RunConfig, run_dir: Path, world, train, test, device,
         eval_fn=_probe_eval(test, cfg.data.n_observed, device),
         progress=progress,
         validation=datasets.validation_set(cfg.world, cfg.data.seq_len, cfg.seed, cfg.data.world),
+        # The VAE-LSTM's two variants train the same VAE: the second run takes it from here.
+        stage_cache=datasets.default_cache_dir() / "stages",
     )
     return model, train_logs
 

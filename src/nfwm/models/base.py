@@ -117,6 +117,13 @@ class WorldModel(nn.Module):
         self._check_stage(stage)
         return None
 
+    def shared_stage(self, stage: str) -> dict | None:
+        """What decides `stage`'s training in this model, for a stage that other models train bit
+        for bit the same way (equal descriptions: the same stage; see `nfwm.stage_cache`), or None
+        when no other model shares it (every stage of this base class)."""
+        self._check_stage(stage)
+        return None
+
     # ---- helpers -----------------------------------------------------------------------
     def _check_stage(self, stage: str) -> None:
         if stage not in self.stages():

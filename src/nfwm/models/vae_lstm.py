@@ -271,6 +271,14 @@ class VAELSTM(WorldModel):
             "met": ratio <= self.sharp_ratio,
         }
 
+    def shared_stage(self, stage: str) -> dict | None:
+        """Stage "vae" is the same in both LSTM losses (`lstm_loss` decides the LSTM stage only, and
+        the model is built the same way): the latent and pixel variants share it."""
+        self._check_stage(stage)
+        if stage != "vae":
+            return None
+        return {"model": "vae_lstm", "hparams": {k: v for k, v in self.hparams.items() if k != "lstm_loss"}}
+
     def stage_loss(self, stage: str, frames: Tensor, motors: Tensor | None, n_observed: int):
         """Stage "vae": the VAE loss over frames drawn from each sequence. Stage "lstm", the VAE frozen:
         the teacher-forced next-latent MSE ("latent") or the blind rollout's frame MSE ("pixel")."""
@@ -311,6 +319,9 @@ class VAELSTMPixel(VAELSTM):
     the blind rollout's decoded frames, the loss the paper reports for its models."""
 
     name = "vae_lstm_pixel"
+    first_stage_of = "vae_lstm"
+    """The model whose runs train this model's first stage bit for bit (`shared_stage`): a sweep
+    runs this model's runs after the others, so that each can take its VAE from the stage cache."""
 
     def __init__(self, *args, lstm_loss: str = "pixel", **kwargs):
         super().__init__(*args, lstm_loss=lstm_loss, **kwargs)

@@ -15,6 +15,7 @@ from pathlib import Path
 from ..config import load_preset, parse_override, resolve
 from ..experiments import check_buildable, is_finished
 from ..io import NfwmError
+from ..models import MODELS
 from .grid import _NAME, _describe, grid
 from .jobs import INTERRUPTED, _Context, _usable_cpus
 from .local import _run_local
@@ -31,6 +32,12 @@ class SweepResult:
     """The paths `write_report` wrote, or None if no report was written."""
     returncode: int
     """0: every run finished; 1: some did not; 130 (SIGINT), 143 (SIGTERM, SIGUSR2), 129 (SIGHUP): stopped."""
+
+
+def _run_order(spec) -> tuple[bool, bool]:
+    """Sort key of a run in the sweep's queue (see `reproduce`)."""
+    takes_first_stage = getattr(MODELS.get(spec.model), "first_stage_of", None) is not None
+    return spec.experiment != "catching", takes_first_stage
 
 
 def _preset_arg(preset: str | Path) -> str:
@@ -112,8 +119,10 @@ def reproduce(
     cmd = list(train_cmd) if train_cmd else [sys.executable, "-m", "nfwm", "train"]
     ctx = _Context(str(runs), _preset_arg(preset), overrides, cmd, device, threads, executor)
     finished = [s for s in specs if is_finished(s.run_dir(runs))]
-    # The long catching runs first, so the short prediction runs fill the last workers' tail.
-    todo = sorted((s for s in specs if not is_finished(s.run_dir(runs))), key=lambda s: s.experiment != "catching")
+    # The long catching runs first, so the short prediction runs fill the last workers' tail; last
+    # the runs of a model that can take its first stage from another model's runs (the pixel
+    # VAE-LSTM's VAE, from the stage cache), when those have trained it.
+    todo = sorted((s for s in specs if not is_finished(s.run_dir(runs))), key=_run_order)
     print(
         f"sweep of preset {preset}: {len(specs)} runs in {runs}, {len(finished)} finished, {len(todo)} to run"
         + (f" ({jobs or 1} at a time, {threads} thread(s) each)" if executor == "local" and todo else "")
