@@ -53,18 +53,25 @@ def blind_mse(pred, target) -> float:
     Pass the blind steps only, e.g. pred[:, n_observed:] and frames[:, n_observed:]:
     this is the paper's prediction loss.
     """
-    pred, target = as_numpy(pred).astype(np.float64), as_numpy(target).astype(np.float64)
+    pred, target = as_numpy(pred), as_numpy(target)
     if pred.shape != target.shape:
         raise ValueError(f"pred {pred.shape} and target {target.shape} differ in shape")
-    return float(np.mean((pred - target) ** 2))
+    return float(np.mean(_squared_error(pred, target)))
+
+
+def _squared_error(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(pred - target)^2 in float64, computed without float64 copies of the inputs (the same
+    values as converting both first)."""
+    err = np.subtract(pred, target, dtype=np.float64)
+    return np.square(err, out=err)
 
 
 def mse_per_step(pred, target) -> np.ndarray:
     """MSE at each time step, (B, T, ...) -> (T,): averaged over the batch and every pixel."""
-    pred, target = as_numpy(pred).astype(np.float64), as_numpy(target).astype(np.float64)
+    pred, target = as_numpy(pred), as_numpy(target)
     if pred.shape != target.shape or pred.ndim < 2:
         raise ValueError(f"pred {pred.shape} and target {target.shape} must be the same (B, T, ...) shape")
-    err = (pred - target) ** 2  # (B, T, ...)
+    err = _squared_error(pred, target)  # (B, T, ...)
     return err.reshape(err.shape[0], err.shape[1], -1).mean(axis=(0, 2))  # (T,)
 
 
@@ -94,7 +101,7 @@ def centroids(frames) -> np.ndarray:
     positive intensity has no centre: its centroid is NaN, which `displacements`
     and `failure_modes` carry through and then exclude.
     """
-    w = np.clip(as_numpy(frames).astype(np.float64), 0.0, None)  # (..., H, W)
+    w = np.maximum(as_numpy(frames), 0.0, dtype=np.float64)  # (..., H, W), one float64 array
     H, W = w.shape[-2:]
     mass = w.sum(axis=(-2, -1))  # (...)
     rows, cols = np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64)
