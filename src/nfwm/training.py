@@ -364,7 +364,6 @@ def fit(
                 eval_fn,
                 validation,
                 progress,
-                ckpt_path,
                 log,
                 writer,
                 share,
@@ -536,23 +535,9 @@ def _goal_check(model, stage: str, step: int, validation, t: TrainConfig, target
 
 
 def _train(
-    model,
-    cfg,
-    stages,
-    frames,
-    motors,
-    device,
-    state,
-    guard,
-    eval_fn,
-    validation,
-    progress,
-    ckpt_path,
-    log,
-    writer,
-    share,
+    model, cfg, stages, frames, motors, device, state, guard, eval_fn, validation, progress, log, writer, share
 ) -> dict:
-    t, n_obs = cfg.train, cfg.data.n_observed
+    t, n_obs, ckpt_path = cfg.train, cfg.data.n_observed, writer.path
     summary = dict(state["summary"]) if state else {"stages": {}, "wall_s": 0.0, "complete": False, "eval": None}
     precision = summary["precision"] = run_precision(t.precision, device, summary if state else None, ckpt_path)
     wall = state["wall_s"] if state else 0.0
