@@ -2,6 +2,7 @@
 
     python bench/reproduce_time.py runs                 # the runs directory of `make reproduce`
     python bench/reproduce_time.py runs --wall-s 2950   # also the end-to-end time measured outside
+    python bench/reproduce_time.py runs --against old_runs   # beside another grid's times
 
 Reads `RUNS/sweep.jsonl` (the sweep's own log: start and end of every run, of the sweep)
 and each run's `metrics.json` (`wall_time_s`: the time of each phase inside the run).
@@ -15,6 +16,11 @@ Prints one JSON object:
                           (process start-up, imports, model building)
     outside_sweep_s       --wall-s minus sweep_wall_s: the set-up (virtualenv, install) and the
                           report with its figures, which run before and after the sweep
+    against               with --against OTHER_RUNS: per group (experiment/world/model) the summed
+                          run time here and there and their ratio, how many runs recorded the same
+                          metrics.json to every digit but its timings (every stage's losses, the
+                          evaluations), and the time ratio over those runs alone: the same
+                          arithmetic, so the machine's own speed-up or slow-down between the grids
 
 Phases: prediction runs record data / train / eval; catching runs record the world
 model's test data (`data_world_model`), the world-model stage, the catch predictor's test
@@ -39,10 +45,58 @@ def _time(row: dict) -> float:
     return datetime.fromisoformat(row["time"]).timestamp()
 
 
+def _finished(runs: Path) -> dict:
+    """{run key: its sweep.jsonl end record} of the runs that finished."""
+    log = [json.loads(line) for line in (runs / "sweep.jsonl").read_text().splitlines() if line.strip()]
+    return {r["run"]: r for r in log if r["event"] == "end" and r.get("status") == "done"}
+
+
+def _results(value):
+    """Everything a run's metrics.json records but its timings: losses of every stage, evaluations,
+    catch rates. Two runs that agree on all of it to every digit did the same arithmetic."""
+    if isinstance(value, dict):
+        return {k: _results(v) for k, v in value.items() if "wall" not in k and k not in ("time", "resumed")}
+    if isinstance(value, list):
+        return [_results(v) for v in value]
+    return value
+
+
+def against(runs: Path, other: Path) -> dict:
+    """Run time per group (experiment/world/model) against the same runs of another grid, and
+    which runs came out with the same numbers to every digit. The runs whose results are the same
+    did the same arithmetic, so their time ratio is how much faster or slower the machine was."""
+    ends, other_ends = _finished(runs), _finished(other)
+    groups = defaultdict(lambda: {"runs": 0, "run_s": 0.0, "against_s": 0.0, "same_results": 0})
+    same = {"runs": 0, "run_s": 0.0, "against_s": 0.0}
+    for key in sorted(set(ends) & set(other_ends)):
+        mine = _results(json.loads((runs / key / "metrics.json").read_text()))
+        theirs = _results(json.loads((other / key / "metrics.json").read_text()))
+        g = groups[key.rsplit("/", 1)[0]]
+        g["runs"] += 1
+        g["run_s"] += ends[key]["wall_s"]
+        g["against_s"] += other_ends[key]["wall_s"]
+        if mine == theirs:
+            g["same_results"] += 1
+            same["runs"] += 1
+            same["run_s"] += ends[key]["wall_s"]
+            same["against_s"] += other_ends[key]["wall_s"]
+
+    def rounded(d: dict) -> dict:
+        ratio = round(d["run_s"] / d["against_s"], 3) if d["against_s"] else None
+        return {**d, "run_s": round(d["run_s"], 1), "against_s": round(d["against_s"], 1), "ratio": ratio}
+
+    return {
+        "runs_dir": str(other),
+        "groups": {k: rounded(v) for k, v in sorted(groups.items())},
+        "runs_with_the_same_results": rounded(same),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs")
     ap.add_argument("--wall-s", type=float, default=None, help="end-to-end seconds measured outside (make reproduce)")
+    ap.add_argument("--against", type=Path, default=None, help="another grid's runs directory to compare times with")
     args = ap.parse_args()
     runs = Path(args.runs)
     log = [json.loads(line) for line in (runs / "sweep.jsonl").read_text().splitlines() if line.strip()]
@@ -84,6 +138,8 @@ def main() -> None:
             for k, v in sorted(per.items())
         },
     }
+    if args.against is not None:
+        out["against"] = against(runs, args.against)
     print(json.dumps(out, indent=1))
 
 
