@@ -144,6 +144,24 @@ def test_blind_mse_and_per_step():
         metrics.blind_mse(pred, target[:, :2])
 
 
+def test_float64_measures_equal_converting_the_inputs_first_bit_for_bit():
+    """The squared errors and centroid weights are formed in float64 without float64 copies of
+    the float32 inputs (non-contiguous views of them, as the experiments pass): the same values as
+    converting both inputs first."""
+    g = torch.Generator().manual_seed(0)
+    pred = (torch.rand(6, 9, 1, 11, 13, generator=g) - 0.2)[:, 2:]  # negative values, a strided view
+    true = torch.rand(6, 9, 1, 11, 13, generator=g)[:, 2:]
+    p64, t64 = pred.numpy().astype(np.float64), true.numpy().astype(np.float64)
+    err = (p64 - t64) ** 2
+    assert np.array_equal(metrics.mse_per_step(pred.numpy(), true.numpy()), err.reshape(6, 7, -1).mean(axis=(0, 2)))
+    assert metrics.blind_mse(pred.numpy(), true.numpy()) == float(np.mean(err))
+    w = np.clip(p64[:, :, 0], 0.0, None)
+    rows, cols = np.arange(11.0), np.arange(13.0)
+    mass = w.sum(axis=(-2, -1))
+    expected = np.stack([(w.sum(axis=-2) * cols).sum(-1) / mass, (w.sum(axis=-1) * rows).sum(-1) / mass], -1)
+    assert np.array_equal(metrics.centroids(pred.numpy()[:, :, 0]), expected)
+
+
 def test_trivial_references_on_hand_made_frames():
     frames = np.zeros((1, 4, 1, 2, 2))
     frames[0, 0, 0, 0, 0] = 1.0  # observed, not scored
