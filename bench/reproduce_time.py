@@ -45,9 +45,13 @@ def _time(row: dict) -> float:
     return datetime.fromisoformat(row["time"]).timestamp()
 
 
-def _finished(runs: Path) -> dict:
-    """{run key: its sweep.jsonl end record} of the runs that finished."""
-    log = [json.loads(line) for line in (runs / "sweep.jsonl").read_text().splitlines() if line.strip()]
+def _sweep_log(runs: Path) -> list[dict]:
+    """The records of RUNS/sweep.jsonl."""
+    return [json.loads(line) for line in (runs / "sweep.jsonl").read_text().splitlines() if line.strip()]
+
+
+def _finished(log: list[dict]) -> dict:
+    """{run key: its end record} of the runs of a sweep log that finished."""
     return {r["run"]: r for r in log if r["event"] == "end" and r.get("status") == "done"}
 
 
@@ -65,7 +69,7 @@ def against(runs: Path, other: Path) -> dict:
     """Run time per group (experiment/world/model) against the same runs of another grid, and
     which runs came out with the same numbers to every digit. The runs whose results are the same
     did the same arithmetic, so their time ratio is how much faster or slower the machine was."""
-    ends, other_ends = _finished(runs), _finished(other)
+    ends, other_ends = _finished(_sweep_log(runs)), _finished(_sweep_log(other))
     groups = defaultdict(lambda: {"runs": 0, "run_s": 0.0, "against_s": 0.0, "same_results": 0})
     same = {"runs": 0, "run_s": 0.0, "against_s": 0.0}
     for key in sorted(set(ends) & set(other_ends)):
@@ -99,9 +103,9 @@ def main() -> None:
     ap.add_argument("--against", type=Path, default=None, help="another grid's runs directory to compare times with")
     args = ap.parse_args()
     runs = Path(args.runs)
-    log = [json.loads(line) for line in (runs / "sweep.jsonl").read_text().splitlines() if line.strip()]
+    log = _sweep_log(runs)
     starts = [r for r in log if r["event"] == "start"]
-    ends = {r["run"]: r for r in log if r["event"] == "end" and r.get("status") == "done"}
+    ends = _finished(log)
     sweep_end = [r for r in log if r["event"] == "sweep_end"]
     per = defaultdict(lambda: {"runs": 0, "run_s": 0.0, "phases_s": defaultdict(float)})
     totals = defaultdict(float)
