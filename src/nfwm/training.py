@@ -322,7 +322,8 @@ def fit(
             state = checkpoint.read(ckpt_path)
             checkpoint.check_compatible(state, ckpt_path, config=cfg_dict, config_hash=cfg_hash, **identity)
         share, shared_lines = None, None
-        if stage_cache is not None and len(stages) > 1:
+        # The key hashes the training data: only a run that has not left its first stage needs it.
+        if stage_cache is not None and len(stages) > 1 and (state is None or state["stage_index"] == 0):
             key = stage_cache_mod.key(model, cfg_dict, stages[0], frames, motors, validation, device)
             if key is not None:
                 share = functools.partial(stage_cache_mod.store, stage_cache, key, ckpt_path, metrics_path)
