@@ -78,20 +78,30 @@ def blobs(frames) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     b = ndimage.gaussian_filter(f, sigma=(0, BLUR_SIGMA_PX, BLUR_SIGMA_PX), mode="constant")  # (M, H, W)
     is_max = (b == ndimage.maximum_filter(b, size=(1, 3, 3), mode="constant")) & (b >= MIN_PEAK)
     score = np.where(is_max, b, -np.inf).reshape(M, H * W)
-    top = np.argsort(-score, axis=1, kind="stable")[:, :2]  # (M, 2) flat indices, highest first
-    peaks = np.take_along_axis(score, top, axis=1)  # (M, 2)
-    rows, cols = np.divmod(top, W)  # (M, 2)
-    logb = np.log(np.pad(b, ((0, 0), (1, 1), (1, 1))).clip(min=1e-12))  # (M, H + 2, W + 2), padded by 1
     m = np.arange(M)[:, None]
-    centre = logb[m, rows + 1, cols + 1]  # (M, 2)
+    # The two highest maxima, highest first, ties to the lower flat index: two argmax passes (the
+    # first occurrence wins), where a full stable sort of every pixel took most of the time.
+    first = score.argmax(axis=1)[:, None]  # (M, 1) flat indices
+    peak1 = np.take_along_axis(score, first, axis=1)  # (M, 1)
+    score[m, first] = -np.inf  # (a row without a second maximum only needs peaks -inf there)
+    top = np.concatenate([first, score.argmax(axis=1)[:, None]], axis=1)  # (M, 2)
+    peaks = np.concatenate([peak1, np.take_along_axis(score, top[:, 1:], axis=1)], axis=1)  # (M, 2)
+    rows, cols = np.divmod(top, W)  # (M, 2)
+    padded = np.pad(b, ((0, 0), (1, 1), (1, 1)))  # (M, H + 2, W + 2), padded by 1
+
+    def logb(r, c):
+        """log of the blurred frames at padded rows r and columns c (M, 2): only the pixels the vertex reads."""
+        return np.log(padded[m, r, c].clip(min=1e-12))
+
+    centre = logb(rows + 1, cols + 1)  # (M, 2)
 
     def vertex(minus, plus):
         """The sub-pixel offset of a parabola's vertex through (-1, minus), (0, centre), (1, plus)."""
         curve = minus - 2 * centre + plus  # < 0 at a strict maximum
         return np.where(curve < 0, 0.5 * (minus - plus) / np.where(curve < 0, curve, -1.0), 0.0).clip(-0.5, 0.5)
 
-    x = cols + vertex(logb[m, rows + 1, cols], logb[m, rows + 1, cols + 2])  # (M, 2)
-    y = rows + vertex(logb[m, rows, cols + 1], logb[m, rows + 2, cols + 1])
+    x = cols + vertex(logb(rows + 1, cols), logb(rows + 1, cols + 2))  # (M, 2)
+    y = rows + vertex(logb(rows, cols + 1), logb(rows + 2, cols + 1))
     pos = np.stack([x, y], axis=-1)  # (M, 2, 2)
     found = np.isfinite(peaks)  # (M, 2)
     peaks = np.where(found, peaks, 0.0)
