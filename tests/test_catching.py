@@ -22,6 +22,7 @@ from nfwm.io import NfwmError, read_jsonl
 from nfwm.models import build_model
 from nfwm.models.catch_predictor import CatchPredictor
 from nfwm.models.policy import PhysicsSimulator, Policy, PolicyController, PolicyTrainer, WorldModelSimulator, imagine
+from nfwm.precision import can_compile, resolve_compile
 from nfwm.worlds import arm, make_world
 from nfwm.worlds.arm import ArmWorld
 
@@ -511,3 +512,56 @@ def test_a_leaky_encoder_still_passes_a_gradient_when_every_unit_is_pushed_below
     assert isinstance(Policy(world.frame_shape, **SMALL, negative_slope=0.1).encoder.convs[1], torch.nn.LeakyReLU)
     with pytest.raises(NfwmError, match="negative_slope"):
         catching.settings(tiny_config("physics", ["extra.policy.negative_slope=1.5"]))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not can_compile(torch.device("cpu")), reason="torch.compile needs a C++ compiler")
+def test_the_compiled_physics_simulator_matches_the_eager_one():
+    """extra.policy.compile_physics: the compiled step and renderer give the eager frames, states and
+    policy gradients up to rounding, gradients only where they are on, and evaluations stay eager."""
+    world = tiny_world(catch_line_height_m=0.85)
+    _, predictor, policy, starts = tiny_parts(world)
+    eager, compiled = PhysicsSimulator(world), PhysicsSimulator(world, compile=True)
+    assert eager.compiled is None and compiled.compiled is not None
+    for scorer in ("catch_predictor", "soft_catch"):
+        grads, rollouts = [], []
+        for sim in (eager, compiled):
+            trainer = PolicyTrainer(
+                policy,
+                sim,
+                catching.hold_command(world.params),
+                world.params.episode_steps,
+                catch_predictor=predictor,
+                scorer=scorer,
+                soft_catch_fn=world.soft_catch_score,
+            )
+            grads.append(policy_grads(trainer, starts))
+            rollouts.append(trainer.rollout(starts.frames, starts.states, N_OBS))
+        assert grads[0].abs().sum() > 0
+        assert torch.allclose(grads[1], grads[0], rtol=1e-4, atol=1e-6 * grads[0].abs().max()), scorer
+        for key in ("views", "states"):
+            assert torch.allclose(rollouts[1][key], rollouts[0][key], atol=1e-5), (scorer, key)
+    calls = []
+    compiled.compiled = lambda *a: calls.append(1) or compiled._advance(*a)
+    with torch.no_grad():
+        compiled.step(starts.states[:, 0], N_OBS, torch.zeros(len(starts.states), 4), N_OBS)
+    assert calls == []  # without gradients: eager
+    compiled.step(starts.states[:, 0], N_OBS, torch.zeros(len(starts.states), 4), N_OBS)
+    assert calls == [1]
+
+
+def test_compile_physics_resolves_auto_by_what_torch_can_compile_and_rejects_other_values(monkeypatch):
+    cpu = torch.device("cpu")
+    assert resolve_compile("on", cpu, "k") is True and resolve_compile("off", cpu, "k") is False
+    monkeypatch.setenv("CXX", "/nonexistent/c++")
+    assert can_compile(cpu) is False and resolve_compile("auto", cpu, "k") is False
+    monkeypatch.setenv("CXX", "sh")  # any program on the PATH counts as the compiler
+    assert can_compile(cpu) is True and resolve_compile("auto", cpu, "k") is True
+    with pytest.raises(NfwmError, match="extra.policy.compile_physics='yes' is invalid"):
+        resolve_compile("yes", cpu, "extra.policy.compile_physics")
+    with pytest.raises(NfwmError, match="extra.policy.compile_physics"):
+        catching.check_config(tiny_config("physics", ["extra.policy.compile_physics=yes"]))
+    # The presets run the eager simulator: their reported numbers are its (docs/performance.md).
+    for preset in ("quick", "paper"):
+        for model in ("physics", "physics_predictor"):
+            assert catching.check_config(resolve(preset, "catching", "arm", model)).policy.compile_physics == "off"

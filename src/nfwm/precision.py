@@ -1,8 +1,10 @@
-"""Where and in which arithmetic a run trains: the device, AMX detection, bfloat16 autocast."""
+"""Where and in which arithmetic a run trains: the device, AMX detection, bfloat16 autocast, compiling."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import shutil
 
 import torch
 
@@ -53,3 +55,21 @@ def resolve_precision(name: str, device: torch.device) -> str:
 def autocast(device: torch.device, precision: str):
     """The context a training step's forward runs in: bfloat16 autocast, or nothing for float32."""
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
+
+
+def can_compile(device: torch.device) -> bool:
+    """Whether torch.compile's default backend can build code for `device` here: a C++ compiler
+    (the CXX environment variable, else g++, c++ or clang++ on the PATH) for the CPU, Triton for CUDA."""
+    if device.type == "cuda":
+        return importlib.util.find_spec("triton") is not None
+    compilers = [os.environ["CXX"]] if os.environ.get("CXX") else ["g++", "c++", "clang++"]
+    return any(shutil.which(c) for c in compilers)
+
+
+def resolve_compile(name: str, device: torch.device, key: str) -> bool:
+    """An "off"/"on"/"auto" compile setting `key` -> whether to compile on `device`."""
+    if name == "auto":
+        return can_compile(device)
+    if name in ("on", "off"):
+        return name == "on"
+    raise NfwmError(f"{key}={name!r} is invalid: must be one of 'off', 'on', 'auto'")

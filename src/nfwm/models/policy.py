@@ -136,10 +136,20 @@ class WorldModelSimulator:
 
 
 class PhysicsSimulator:
-    """The true arm simulator and renderer: the physics baseline's differentiable simulator."""
+    """The true arm simulator and renderer: the physics baseline's differentiable simulator.
 
-    def __init__(self, world):
+    compile: the steps taken with gradients (the policy's training steps) run one torch.compile'd
+    function of the world's step and renderer. Eager, each frame step is some hundreds of tiny
+    ops on (B,) tensors, dominated by their dispatch; compiled it is one fused kernel forward and
+    one backward (docs/performance.md). Steps without gradients (evaluations) stay eager."""
+
+    def __init__(self, world, compile: bool = False):
         self.world = world
+        self.compiled = torch.compile(self._advance, dynamic=False, fullgraph=True) if compile else None
+
+    def _advance(self, sim_state: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        sim_state = self.world.step(sim_state, action)  # (B, S)
+        return sim_state, self.world.render(sim_state)  # (B, S), (B, 1, H, W)
 
     def start(self, frames: Tensor, states: Tensor) -> Tensor:
         return states[:, 0]  # (B, S) the real start state
@@ -147,8 +157,15 @@ class PhysicsSimulator:
     def step(self, sim_state: Tensor, t: int, action: Tensor, n_observed: int):
         # The true physics stays float32 under a bfloat16 training step (train.precision).
         with torch.autocast(sim_state.device.type, enabled=False):
-            sim_state = self.world.step(sim_state, action)  # (B, S)
-            return sim_state, self.world.render(sim_state), sim_state
+            if self.compiled is None or not torch.is_grad_enabled():
+                sim_state, frame = self._advance(sim_state, action)
+            else:
+                if not sim_state.requires_grad:
+                    # One compiled graph for every step: the start state (a strided view that needs
+                    # no gradient) enters as the later states do, contiguous and requiring one.
+                    sim_state = sim_state.detach().clone().requires_grad_()
+                sim_state, frame = self.compiled(sim_state, action)
+            return sim_state, frame, sim_state
 
 
 def imagine(

@@ -55,6 +55,7 @@ import torch
 from ...config import RunConfig, to_dict, to_toml
 from ...io import NfwmError, atomic_savez, atomic_write_json, atomic_write_text
 from ...models.policy import PhysicsSimulator, WorldModelSimulator
+from ...precision import resolve_compile
 from ...training import resolve_device
 from ...worlds import make_world
 from .data import (
@@ -163,7 +164,8 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
 
     # ---- stage 3: the policy inside the frozen simulator ------------------------------------
     po_cfg = policy_config(cfg, s.policy, scorer, T, upstream=cp_cfg if predictor is not None else wm_cfg)
-    simulator = PhysicsSimulator(world) if world_model is None else WorldModelSimulator(world_model)
+    compile_physics = resolve_compile(s.policy.compile_physics, torch.device(device), "extra.policy.compile_physics")
+    simulator = PhysicsSimulator(world, compile_physics) if world_model is None else WorldModelSimulator(world_model)
     starts = evaluation_starts(world, s.eval_episodes, s.eval_episodes_seed).to(device)
     (trainer, policy_dir, restarts), wall["policy"] = timed(
         lambda: policy_stage(
@@ -174,6 +176,8 @@ def run(cfg: RunConfig, run_dir: str | Path, progress: bool = True) -> dict:
     # ---- deployment in the real simulator, without fine-tuning ------------------------------
     (deployed, scripted), wall["deploy"] = timed(lambda: deploy_policy(world, trainer, starts, n_obs, device))
     po_out = policy_summary(trainer, policy_dir, restarts, scorer)
+    if world_model is None:
+        po_out["compiled_physics"] = compile_physics  # the resolved extra.policy.compile_physics
     diagnostics = policy_diagnostics(
         world,
         world_model,

@@ -125,6 +125,11 @@ class PolicySettings:
     """The head also reads the current frame's features (`Policy`): a saturated GRU cannot blind it."""
     negative_slope: float = 0.0
     """Leaky ReLUs of this slope in its frame encoder (0 = ReLU): no layer of it can die."""
+    compile_physics: Literal["off", "on", "auto"] = "off"
+    """torch.compile the true simulator's step and renderer in the policy's training steps (the
+    physics baselines; a world model's policy never runs them): "on", "off", or "auto" (on where
+    torch can compile: a C++ compiler for the CPU, Triton for CUDA). A compiled step rounds
+    differently from an eager one (gradients agree to about 1e-5 of their size)."""
 
 
 @dataclass
