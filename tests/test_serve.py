@@ -501,8 +501,10 @@ def rss_mb(pid: int) -> float:
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads the server's RSS from /proc")
 def test_20_clients_for_20_s_bounded_memory_and_no_error(tmp_path):
     """18 clients launch, drive and acknowledge; 2 are slow (one never acknowledges, one never
-    reads). The server's RSS after 20 s stays near its RSS after a first round of 20 clients
-    whose sessions each reached their largest (an episode record of RECORD_STEPS steps)."""
+    reads), in two rounds of 20 s after a first round of 20 clients whose sessions each reached
+    their largest (an episode record of RECORD_STEPS steps). A leak grows the server's RSS in
+    every round; the allocator can still settle in the first (it grew 41 MB once in the full
+    suite on the 2-core machine, 0-12 MB a round run alone), so the bound is on the second."""
     proc, url = serve_process(log=tmp_path / "err")
     MOTOR = json.dumps({"type": "motor", "shoulder_c": 1, "shoulder_r": 0.5, "elbow_c": 1, "elbow_r": -0.5})
     results: dict[int, dict] = {}
@@ -560,7 +562,10 @@ def test_20_clients_for_20_s_bounded_memory_and_no_error(tmp_path):
             t.join(seconds + 60)
 
     try:
-        round_of(5, fill=True)  # every session at its largest at once: the measured round can only reuse
+        round_of(5, fill=True)  # every session at its largest at once: the measured rounds can only reuse
+        time.sleep(1)
+        warm = rss_mb(proc.pid)
+        round_of(20)
         time.sleep(1)
         before = rss_mb(proc.pid)
         round_of(20)
@@ -574,5 +579,7 @@ def test_20_clients_for_20_s_bounded_memory_and_no_error(tmp_path):
     assert not bad, bad
     assert all(r["frames"] > 10 for r in normal), results
     assert results[0]["frames"] <= 2, results[0]
-    print(f"server RSS {before:.0f} MB after the warm round, {after:.0f} MB after 20 clients x 20 s")
-    assert after - before < 40, (before, after)
+    print(
+        f"server RSS {warm:.0f} MB after the warm round, {before:.0f} and {after:.0f} MB after 20 clients x 20 s twice"
+    )
+    assert after - before < 40, (warm, before, after)
