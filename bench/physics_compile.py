@@ -20,14 +20,13 @@ import argparse
 import json
 import os
 import platform
-import time
 
 import torch
 
 from _common import cpu_model
 from nfwm.models.policy import PhysicsSimulator
 from nfwm.precision import can_compile
-from precision import Stepper, build_job
+from precision import Stepper, build_job, interleaved
 
 
 def measure(repeat: int, precision: str, device) -> dict:
@@ -37,16 +36,7 @@ def measure(repeat: int, precision: str, device) -> dict:
         if name == "compiled":
             model.simulator = PhysicsSimulator(model.simulator.world, compile=True)
         steppers[name] = Stepper(model, "policy", batch, clip, precision, device)
-    first, t0 = {}, {}
-    for name, s in steppers.items():
-        t0[name] = time.perf_counter()
-        first[name] = s.step()[1]
-        t0[name] = time.perf_counter() - t0[name]
-    times = {name: [] for name in steppers}
-    for _ in range(max(1, repeat)):
-        for name, s in steppers.items():
-            times[name].append(s.step()[0])
-    best = {name: min(v) for name, v in times.items()}
+    first, t0, best = interleaved(steppers, repeat)
     return {
         "eager_s": round(best["eager"], 4),
         "compiled_s": round(best["compiled"], 4),

@@ -175,17 +175,27 @@ class Stepper:
                 p.requires_grad_(True)
 
 
+def interleaved(steppers: dict, repeat: int) -> tuple[dict, dict, dict]:
+    """Each stepper's first step (the warm-up: its loss and seconds), then `repeat` rounds that
+    alternate them, so the shared machine's drift falls on all alike; the best time of each."""
+    first_loss, first_s = {}, {}
+    for name, s in steppers.items():
+        t0 = time.perf_counter()
+        first_loss[name] = s.step()[1]
+        first_s[name] = time.perf_counter() - t0
+    times = {name: [] for name in steppers}
+    for _ in range(max(1, repeat)):
+        for name, s in steppers.items():
+            times[name].append(s.step()[0])
+    return first_loss, first_s, {name: min(v) for name, v in times.items()}
+
+
 def measure(job: str, repeat: int, device) -> list[dict]:
     model, batch, clip = build_job(job, device)
     rows = []
     for stage in model.stages():
         steppers = {p: Stepper(copy.deepcopy(model), stage, batch, clip, p, device) for p in ("float32", "bfloat16")}
-        first = {p: s.step()[1] for p, s in steppers.items()}  # warm-up, from the same weights
-        times = {p: [] for p in steppers}
-        for _ in range(max(1, repeat)):
-            for p, s in steppers.items():
-                times[p].append(s.step()[0])
-        best = {p: min(v) for p, v in times.items()}
+        first, _, best = interleaved(steppers, repeat)  # the first steps from the same weights
         rows.append(
             {
                 "job": job,
