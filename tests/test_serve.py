@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import shutil
 import subprocess
@@ -501,10 +502,11 @@ def rss_mb(pid: int) -> float:
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads the server's RSS from /proc")
 def test_20_clients_for_20_s_bounded_memory_and_no_error(tmp_path):
     """18 clients launch, drive and acknowledge; 2 are slow (one never acknowledges, one never
-    reads), in two rounds of 20 s after a first round of 20 clients whose sessions each reached
-    their largest (an episode record of RECORD_STEPS steps). A leak grows the server's RSS in
-    every round; the allocator can still settle in the first (it grew 41 MB once in the full
-    suite on the 2-core machine, 0-12 MB a round run alone), so the bound is on the second."""
+    reads), in rounds of 20 s (two; NFWM_SERVE_LOAD_ROUNDS sets more, a soak) after a first round
+    of 20 clients whose sessions each reached their largest (an episode record of RECORD_STEPS
+    steps). A leak grows the server's RSS in every round; the allocator can still settle in the
+    first (it grew 41 MB once in the full suite on the 2-core machine, 0-12 MB a round run
+    alone), so the bound is on the rounds after it."""
     proc, url = serve_process(log=tmp_path / "err")
     MOTOR = json.dumps({"type": "motor", "shoulder_c": 1, "shoulder_r": 0.5, "elbow_c": 1, "elbow_r": -0.5})
     results: dict[int, dict] = {}
@@ -560,26 +562,26 @@ def test_20_clients_for_20_s_bounded_memory_and_no_error(tmp_path):
             t.start()
         for t in threads:
             t.join(seconds + 60)
+        # Every round is checked, not only the last: no well-formed client failed or got an error,
+        # the acknowledging ones were served, the one that never acknowledges got no more than it asked.
+        bad = {k: r for k, r in results.items() if k >= 2 and (r["failed"] is not None or r["errors"])}
+        assert not bad, bad
+        if not fill:
+            assert all(results[k]["frames"] > 10 for k in range(2, 20)), results
+            assert results[0]["frames"] <= 2, results[0]
+        results.clear()
 
     try:
         round_of(5, fill=True)  # every session at its largest at once: the measured rounds can only reuse
         time.sleep(1)
-        warm = rss_mb(proc.pid)
-        round_of(20)
-        time.sleep(1)
-        before = rss_mb(proc.pid)
-        round_of(20)
-        time.sleep(1)
-        after = rss_mb(proc.pid)
+        rss = [rss_mb(proc.pid)]  # after the warm round, then after each measured one
+        for _ in range(max(2, int(os.environ.get("NFWM_SERVE_LOAD_ROUNDS", "2")))):
+            round_of(20)
+            time.sleep(1)
+            rss.append(rss_mb(proc.pid))
         assert proc.poll() is None, "the server died"
     finally:
         stop(proc)
-    normal = [results[k] for k in range(2, 20)]
-    bad = {k: r for k, r in results.items() if k >= 2 and (r["failed"] is not None or r["errors"])}
-    assert not bad, bad
-    assert all(r["frames"] > 10 for r in normal), results
-    assert results[0]["frames"] <= 2, results[0]
-    print(
-        f"server RSS {warm:.0f} MB after the warm round, {before:.0f} and {after:.0f} MB after 20 clients x 20 s twice"
-    )
-    assert after - before < 40, (warm, before, after)
+    print(f"server RSS {rss[0]:.0f} MB after the warm round, then after each round of 20 clients x 20 s (MB):")
+    print(" ".join(f"{r:.0f}" for r in rss[1:]))
+    assert max(rss[2:]) - rss[1] < 40, rss
