@@ -2,6 +2,7 @@
 
     python bench/precision.py                         # every job, one thread, 3 repeats
     python bench/precision.py --jobs prediction/neural_field policy/neural_field --repeat 5
+    python bench/precision.py --precisions float32    # the float32 steps alone (a CPU without AMX)
     ONEDNN_MAX_CPU_ISA=AVX512_CORE_BF16 python bench/precision.py   # as on a CPU without AMX
     ONEDNN_MAX_CPU_ISA=AVX2 python bench/precision.py                # as on an AVX2 laptop
 
@@ -13,6 +14,8 @@ stage's parameters only. After one warm-up step each, `--repeat` rounds alternat
 two, so the shared machine's drift falls on both alike; the best time of each is kept.
 `speedup` is float32's time over bfloat16's; `first_loss_rel_diff` compares the two
 losses of the first step, computed from the same weights on the same batch.
+`--precisions float32` times float32 alone (a CPU without AMX, where oneDNN emulates bfloat16
+and its steps take many times float32's): then no speedup or difference is reported.
 
 The jobs, at the quick preset's sizes (nfwm.config.resolve("quick", ...)):
 
@@ -190,23 +193,22 @@ def interleaved(steppers: dict, repeat: int) -> tuple[dict, dict, dict]:
     return first_loss, first_s, {name: min(v) for name, v in times.items()}
 
 
-def measure(job: str, repeat: int, device) -> list[dict]:
+PRECISIONS = ("float32", "bfloat16")
+
+
+def measure(job: str, repeat: int, device, precisions=PRECISIONS) -> list[dict]:
     model, batch, clip = build_job(job, device)
     rows = []
     for stage in model.stages():
-        steppers = {p: Stepper(copy.deepcopy(model), stage, batch, clip, p, device) for p in ("float32", "bfloat16")}
+        steppers = {p: Stepper(copy.deepcopy(model), stage, batch, clip, p, device) for p in precisions}
         first, _, best = interleaved(steppers, repeat)  # the first steps from the same weights
-        rows.append(
-            {
-                "job": job,
-                "stage": stage,
-                "float32_s": round(best["float32"], 4),
-                "bfloat16_s": round(best["bfloat16"], 4),
-                "speedup": round(best["float32"] / best["bfloat16"], 3),
-                "first_loss": first["float32"],
-                "first_loss_rel_diff": abs(first["bfloat16"] - first["float32"]) / max(abs(first["float32"]), 1e-30),
-            }
-        )
+        row = {"job": job, "stage": stage}
+        row.update({f"{p}_s": round(best[p], 4) for p in precisions})
+        row["first_loss"] = first[precisions[0]]
+        if len(precisions) == 2:
+            row["speedup"] = round(best["float32"] / best["bfloat16"], 3)
+            row["first_loss_rel_diff"] = abs(first["bfloat16"] - first["float32"]) / max(abs(first["float32"]), 1e-30)
+        rows.append(row)
     return rows
 
 
@@ -216,10 +218,14 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    parser.add_argument(
+        "--precisions", nargs="+", choices=PRECISIONS, default=list(PRECISIONS), help="which to time (default both)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
-    rows = [row for job in args.jobs for row in measure(job, args.repeat, device)]
+    precisions = tuple(p for p in PRECISIONS if p in args.precisions)
+    rows = [row for job in args.jobs for row in measure(job, args.repeat, device, precisions)]
     out = {
         "benchmark": "precision",
         "torch": torch.__version__,
@@ -231,6 +237,7 @@ def main() -> None:
         "cpu_has_amx": cpu_has_amx(),
         "onednn_max_cpu_isa": os.environ.get("ONEDNN_MAX_CPU_ISA"),
         "repeat": args.repeat,
+        "precisions": list(precisions),
         "results": rows,
     }
     if device.type == "cuda":

@@ -37,6 +37,24 @@ def test_precision_benchmark_times_each_job_in_both_precisions():
     assert isinstance(out["cpu_has_amx"], bool)
 
 
+def test_precision_benchmark_times_float32_alone_when_asked():
+    """--precisions float32: the steps of a CPU without AMX, with no emulated bfloat16 beside them."""
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "precision.py"), "--jobs", "catch_predictor", "--repeat", "1"]
+        + ["--precisions", "float32"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT / "bench",
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["precisions"] == ["float32"]
+    (row,) = out["results"]
+    assert row["float32_s"] > 0 and row["first_loss"] > 0
+    assert "bfloat16_s" not in row and "speedup" not in row
+
+
 def test_replay_benchmark_times_each_world_model_in_both_precisions():
     proc = subprocess.run(
         [sys.executable, str(ROOT / "bench" / "replay_precision.py"), "--episodes", "4", "--repeat", "1"],

@@ -1,5 +1,10 @@
 """bench/throughput.py, tiny: the field's analytic FLOP count agrees with torch's flop counter,
-and the other training steps (--jobs) are timed against the same matmul reference."""
+and the other training steps (--jobs) are timed against the same matmul reference.
+
+The steps run in the precision the presets train in on this CPU (`train.precision = "auto"`):
+bfloat16 (--amp) with AMX tiles, float32 without, where oneDNN emulates bfloat16: on a 2-core AMD
+EPYC a ballistic step took 16.3 s in bfloat16 against 1.14 s in float32 (`bench/precision.py`),
+and this test ran past its 600 s with --amp."""
 
 from __future__ import annotations
 
@@ -8,12 +13,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+from nfwm.precision import cpu_has_amx
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_throughput_counts_the_fields_flops_and_times_the_other_steps():
     cmd = [sys.executable, str(ROOT / "bench" / "throughput.py"), "--configs", "ballistic", "--threads", "1"]
-    cmd += ["--repeat", "1", "--no-layouts", "--amp", "--jobs", "catch_predictor", "policy/physics"]
+    cmd += ["--repeat", "1", "--no-layouts", "--jobs", "catch_predictor", "policy/physics"]
+    cmd += ["--amp"] if cpu_has_amx() else []
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT / "bench", timeout=600)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
@@ -25,4 +33,6 @@ def test_throughput_counts_the_fields_flops_and_times_the_other_steps():
     assert [(r["job"], r["stage"]) for r in rows] == [("catch_predictor", "catch"), ("policy/physics", "policy")]
     for r in rows:
         assert r["seconds_per_step"] > 0 and r["gflop_per_step_counted"] > 0
-        assert abs(r["ratio_to_matmul"] - r["gflops"] / r["matmul_reference_gflops"]) < 2e-3
+        # The three are rounded apart (to 0.001, 0.01 and 0.1): they agree to what the roundings allow.
+        ratio, gflops, ref = r["ratio_to_matmul"], r["gflops"], r["matmul_reference_gflops"]
+        assert abs(ratio - gflops / ref) <= 5e-4 + 1.01 * (gflops / ref) * (0.005 / gflops + 0.05 / ref), r

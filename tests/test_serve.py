@@ -510,6 +510,10 @@ def test_20_clients_for_20_s_bounded_memory_and_no_error(tmp_path):
     proc, url = serve_process(log=tmp_path / "err")
     MOTOR = json.dumps({"type": "motor", "shoulder_c": 1, "shoulder_r": 0.5, "elbow_c": 1, "elbow_r": -0.5})
     results: dict[int, dict] = {}
+    # The first round sends every session's RECORD_STEPS + 10 steps at once, about 2,300 model
+    # steps for the one event loop: on a 2-core AMD EPYC a client waited up to 11.9 s for its next
+    # frame there (the measured rounds at most 0.25 s), so that round waits longer than the others.
+    burst_s = 60
 
     def client(k: int, seconds: float, kind: str, fill: bool) -> None:
         counts = {"frames": 0, "errors": 0, "failed": None}
@@ -531,7 +535,7 @@ def test_20_clients_for_20_s_bounded_memory_and_no_error(tmp_path):
                         time.sleep(0.01)
                         continue
                     try:
-                        m = recv(ws, timeout=1 if kind == "lazy" else 5)
+                        m = recv(ws, timeout=1 if kind == "lazy" else burst_s if fill else 5)
                     except TimeoutError:
                         if kind == "lazy":  # it asked for nothing more: nothing more comes
                             continue
