@@ -3,7 +3,7 @@ import os
 import pytest
 import torch
 
-# Two cores on CI: one thread per test process keeps timings predictable.
+# Two cores on CI, two test processes (the Makefile's PYTEST_WORKERS): one thread each.
 torch.set_num_threads(int(os.environ.get("NFWM_TEST_THREADS", "1")))
 
 
