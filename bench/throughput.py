@@ -28,7 +28,8 @@ GFLOP/s = step FLOPs / seconds per step; `ratio_to_matmul` divides it by the ref
 Variants, timed side by side with the plain step (`eager`), their repeats interleaved; for a
 choice the model keeps, its speed-up is the variant's time over eager's:
 
-    contiguous             the state in NCHW, where NeuralField keeps it channels_last on the CPU
+    contiguous             the state in NCHW (NeuralField keeps it channels_last on the CPU, NCHW on AVX2)
+    channels_last          the state in channels_last
     channels_last_weights  the weights in channels_last too, beside the state
     compile                (--compile) torch.compile of NeuralField.update; compile time reported apart
     euler_full             (--tried) h + (dt/tau)(drive - h), where NeuralField.update takes h = drive at dt/tau = 1
@@ -177,6 +178,7 @@ class Case(TimedStep):
             model = model.to(memory_format=torch.channels_last)
         state_layout = {
             "contiguous": torch.contiguous_format,
+            "channels_last": torch.channels_last,
             "former": torch.contiguous_format,
             "channels_last_weights": torch.channels_last,
         }.get(variant)
@@ -420,7 +422,9 @@ def main() -> None:
     parser.add_argument("--amp", action="store_true", help="bfloat16 autocast for the field's step")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile of the field's update")
     parser.add_argument(
-        "--no-layouts", action="store_true", help="skip the layout variants (contiguous, channels_last_weights)"
+        "--no-layouts",
+        action="store_true",
+        help="skip the layout variants (contiguous, channels_last, channels_last_weights)",
     )
     parser.add_argument(
         "--tried",
@@ -432,7 +436,16 @@ def main() -> None:
         nargs="+",
         default=None,
         metavar="VARIANT",
-        choices=("eager", "contiguous", "channels_last_weights", "compile", "euler_full", "readout_after", "former"),
+        choices=(
+            "eager",
+            "contiguous",
+            "channels_last",
+            "channels_last_weights",
+            "compile",
+            "euler_full",
+            "readout_after",
+            "former",
+        ),
         help="exactly these variants beside eager (instead of the flags' selection)",
     )
     parser.add_argument("--paper", action="store_true", help="also the paper-size arm field (45 x 120)")
@@ -460,7 +473,7 @@ def main() -> None:
     configs = args.configs or (["ballistic", "arm_quick"] + (["arm_paper"] if args.paper else []))
     variants = (
         ["eager"]
-        + ([] if args.no_layouts else ["contiguous", "channels_last_weights"])
+        + ([] if args.no_layouts else ["contiguous", "channels_last", "channels_last_weights"])
         + (["compile"] if args.compile else [])
         + (["euler_full", "readout_after", "former"] if args.tried else [])
     )

@@ -272,11 +272,22 @@ def test_rollout_equals_stepping_and_never_looks_at_blind_frames(name, setting):
     assert not torch.allclose(model.rollout(changed, motors, n_observed=3)[:, 0], preds[:, 0])
 
 
+def test_field_state_layout_is_channels_last_on_the_cpu_but_nchw_on_avx2_and_cuda(monkeypatch):
+    from nfwm.models.neural_field import state_memory_format
+
+    for capability, layout in [("AVX512", torch.channels_last), ("AVX2", torch.contiguous_format)]:
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda c=capability: c)
+        assert state_memory_format(torch.device("cpu")) == layout, capability
+        assert state_memory_format(torch.device("cuda")) == torch.contiguous_format
+
+
 @pytest.mark.parametrize("setting", [BALLISTIC, ARM], ids=["ballistic", "arm"])
-def test_field_state_stays_channels_last_on_the_cpu_and_the_layout_changes_nothing(setting):
-    # The CPU state is channels_last (faster oneDNN convolutions); every update must keep that
-    # layout (a silent conversion would cost a copy per step), and the predictions, states and
-    # gradients must be those of the plain contiguous layout.
+def test_field_state_stays_channels_last_on_the_cpu_and_the_layout_changes_nothing(setting, monkeypatch):
+    # On a CPU that keeps the state channels_last (faster oneDNN convolutions there; this one is
+    # told it is such a CPU), every update must keep that layout (a silent conversion would cost a
+    # copy per step), and the predictions, states and gradients must be those of the plain
+    # contiguous layout.
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
     model = make("neural_field", setting)
     frames, motors = sample(setting, batch=2, steps=6)
     state = model.init_state(2)

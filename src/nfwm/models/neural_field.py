@@ -46,10 +46,13 @@ def conv_gain_bound(weight: Tensor, height: int, width: int) -> Tensor:
 
 
 def state_memory_format(device: torch.device) -> torch.memory_format:
-    """The layout of the field's state: channels_last on the CPU, where oneDNN's convolutions run
-    faster in it (docs/performance.md); every update keeps it, as outputs follow their input's
-    layout. On CUDA it is left contiguous (unmeasured there)."""
-    return torch.channels_last if torch.device(device).type == "cpu" else torch.contiguous_format
+    """The layout of the field's state: channels_last on the CPU, where oneDNN's convolutions ran
+    faster in it on an AVX-512 Xeon, but NCHW on a CPU whose best vector unit is AVX2, where they
+    ran faster that way (docs/performance.md, sections 1 and 7); every update keeps it, as
+    outputs follow their input's layout. On CUDA it is left contiguous (unmeasured there)."""
+    if torch.device(device).type != "cpu" or torch.backends.cpu.get_cpu_capability() == "AVX2":
+        return torch.contiguous_format
+    return torch.channels_last
 
 
 class NeuralField(WorldModel):
