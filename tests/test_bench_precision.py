@@ -12,16 +12,21 @@ ROOT = Path(__file__).resolve().parents[1]
 JOBS = ["catching/vae_lstm", "catch_predictor", "policy/physics", "policy/vae_lstm"]  # the cheap ones
 
 
-def test_precision_benchmark_times_each_job_in_both_precisions():
+def run_bench(script: str, *args: str) -> dict:
+    """The JSON object that bench/<script> prints with these arguments."""
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "precision.py"), "--jobs", *JOBS, "--repeat", "1"],
+        [sys.executable, str(ROOT / "bench" / script), *args],
         capture_output=True,
         text=True,
         cwd=ROOT / "bench",
         timeout=600,
     )
     assert proc.returncode == 0, proc.stderr
-    out = json.loads(proc.stdout)
+    return json.loads(proc.stdout)
+
+
+def test_precision_benchmark_times_each_job_in_both_precisions():
+    out = run_bench("precision.py", "--jobs", *JOBS, "--repeat", "1")
     rows = out["results"]
     assert [(r["job"], r["stage"]) for r in rows] == [
         ("catching/vae_lstm", "vae"),
@@ -39,16 +44,7 @@ def test_precision_benchmark_times_each_job_in_both_precisions():
 
 def test_precision_benchmark_times_float32_alone_when_asked():
     """--precisions float32: the steps of a CPU without AMX, with no emulated bfloat16 beside them."""
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "precision.py"), "--jobs", "catch_predictor", "--repeat", "1"]
-        + ["--precisions", "float32"],
-        capture_output=True,
-        text=True,
-        cwd=ROOT / "bench",
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr
-    out = json.loads(proc.stdout)
+    out = run_bench("precision.py", "--jobs", "catch_predictor", "--repeat", "1", "--precisions", "float32")
     assert out["precisions"] == ["float32"]
     (row,) = out["results"]
     assert row["float32_s"] > 0 and row["first_loss"] > 0
@@ -56,15 +52,7 @@ def test_precision_benchmark_times_float32_alone_when_asked():
 
 
 def test_replay_benchmark_times_each_world_model_in_both_precisions():
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "replay_precision.py"), "--episodes", "4", "--repeat", "1"],
-        capture_output=True,
-        text=True,
-        cwd=ROOT / "bench",
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr
-    rows = json.loads(proc.stdout)["results"]
+    rows = run_bench("replay_precision.py", "--episodes", "4", "--repeat", "1")["results"]
     assert [r["model"] for r in rows] == ["neural_field", "vae_lstm", "conv_lstm"]
     for r in rows:
         assert r["episodes_replayed"] == 10  # 4 exploratory, 4 re-drawn balls, 2 ball removed
