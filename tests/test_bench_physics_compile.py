@@ -2,26 +2,17 @@
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 
+from bench_run import run_bench
 from nfwm.precision import can_compile
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(not can_compile(torch.device("cpu")), reason="torch.compile needs a C++ compiler")
 def test_physics_compile_benchmark_times_both_simulators_from_the_same_weights():
-    cmd = [sys.executable, str(ROOT / "bench" / "physics_compile.py"), "--repeat", "1", "--precision", "float32"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT / "bench", timeout=900)
-    assert proc.returncode == 0, proc.stderr
-    r = json.loads(proc.stdout)["result"]
+    r = run_bench("physics_compile.py", "--repeat", "1", "--precision", "float32", timeout=900)["result"]
     assert r["eager_s"] > 0 and r["compiled_s"] > 0 and r["compile_s"] > 0
     assert r["speedup"] == pytest.approx(r["eager_s"] / r["compiled_s"], rel=0.01)
     # The same weights and batch: the first losses agree up to the compiled kernels' rounding.

@@ -3,26 +3,9 @@ the catch predictor and a policy through the physics simulator, side by side wit
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-from pathlib import Path
+from bench_run import run_bench
 
-ROOT = Path(__file__).resolve().parents[1]
 JOBS = ["catching/vae_lstm", "catch_predictor", "policy/physics", "policy/vae_lstm"]  # the cheap ones
-
-
-def run_bench(script: str, *args: str) -> dict:
-    """The JSON object that bench/<script> prints with these arguments."""
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / script), *args],
-        capture_output=True,
-        text=True,
-        cwd=ROOT / "bench",
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout)
 
 
 def test_precision_benchmark_times_each_job_in_both_precisions():

@@ -8,23 +8,14 @@ and this test ran past its 600 s with --amp."""
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-from pathlib import Path
-
+from bench_run import run_bench
 from nfwm.precision import cpu_has_amx
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_throughput_counts_the_fields_flops_and_times_the_other_steps():
-    cmd = [sys.executable, str(ROOT / "bench" / "throughput.py"), "--configs", "ballistic", "--threads", "1"]
-    cmd += ["--repeat", "1", "--no-layouts", "--jobs", "catch_predictor", "policy/physics"]
-    cmd += ["--amp"] if cpu_has_amx() else []
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT / "bench", timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    out = json.loads(proc.stdout)
+    args = ["--configs", "ballistic", "--threads", "1", "--repeat", "1", "--no-layouts"]
+    args += ["--jobs", "catch_predictor", "policy/physics"] + (["--amp"] if cpu_has_amx() else [])
+    out = run_bench("throughput.py", *args)
     (field,) = out["results"]
     # The formulas of the docstring against what torch counts in one eager step.
     assert abs(field["gflop_per_step_counted"] / field["gflop_per_step"] - 1) < 0.02, field
