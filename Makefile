@@ -19,6 +19,7 @@ PYTEST_ARGS ?=
 # Test processes (pytest-xdist), each test file in one of them; each test runs one torch thread
 # (tests/conftest.py). 2 fits the 2-core CI machine; 0 runs every test in this process.
 PYTEST_WORKERS ?= 2
+PYTEST := $(PY) -m pytest -n $(PYTEST_WORKERS) --dist loadfile
 # `make reproduce SEEDS=10` runs the quick grid with the paper's 10 seeds (default: the preset's 3).
 SEEDS ?=
 
@@ -40,14 +41,14 @@ $(VENV)/.installed-test: $(VENV)/.installed
 venv: $(VENV)/.installed-test
 
 test: $(VENV)/.installed-test
-	$(PY) -m pytest -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
+	$(PYTEST) $(PYTEST_ARGS)
 
 lint: $(VENV)/.installed-test
 	$(VENV)/bin/ruff check src bench tests
 	$(VENV)/bin/ruff format --check src bench tests
 
 test-fast: $(VENV)/.installed-test
-	$(PY) -m pytest -n $(PYTEST_WORKERS) --dist loadfile -m "not slow" $(PYTEST_ARGS)
+	$(PYTEST) -m "not slow" $(PYTEST_ARGS)
 
 reproduce: $(VENV)/.installed
 	$(VENV)/bin/nfwm reproduce --preset quick --runs runs --jobs 2 $(if $(SEEDS),--seeds $(SEEDS))
