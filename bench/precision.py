@@ -3,6 +3,7 @@
     python bench/precision.py                         # every job, one thread, 3 repeats
     python bench/precision.py --jobs prediction/neural_field policy/neural_field --repeat 5
     python bench/precision.py --precisions float32    # the float32 steps alone (a CPU without AMX)
+    python bench/precision.py --precisions float32 --filter-layouts   # channels-last against NCHW filters
     ONEDNN_MAX_CPU_ISA=AVX512_CORE_BF16 python bench/precision.py   # as on a CPU without AMX
     ONEDNN_MAX_CPU_ISA=AVX2 python bench/precision.py                # as on an AVX2 laptop
 
@@ -16,6 +17,10 @@ two, so the shared machine's drift falls on both alike; the best time of each is
 losses of the first step, computed from the same weights on the same batch.
 `--precisions float32` times float32 alone (a CPU without AMX, where oneDNN emulates bfloat16
 and its steps take many times float32's): then no speedup or difference is reported.
+`--filter-layouts` times, in the first precision asked for, each job's model as the code builds it
+(the convolution filters of the VAE, the catch predictor and the policies' frame encoder
+channels-last) beside a copy whose filters are NCHW (contiguous): `filters_channels_last_s`,
+`filters_contiguous_s` and `speedup_of_channels_last`, the second's time over the first's.
 
 The jobs, at the quick preset's sizes (nfwm.config.resolve("quick", ...)):
 
@@ -212,6 +217,38 @@ def measure(job: str, repeat: int, device, precisions=PRECISIONS) -> list[dict]:
     return rows
 
 
+def with_contiguous_filters(model):
+    """A copy of model whose channels-last convolution filters are NCHW (contiguous)."""
+    model = copy.deepcopy(model)
+    for m in model.modules():
+        if isinstance(m, torch.nn.Conv2d) and not m.weight.is_contiguous():
+            m.to(memory_format=torch.contiguous_format)
+    return model
+
+
+def measure_filter_layouts(job: str, repeat: int, device, precision: str) -> list[dict]:
+    """Each stage's step with the model's channels-last filters and with NCHW ones, interleaved."""
+    model, batch, clip = build_job(job, device)
+    rows = []
+    for stage in model.stages():
+        steppers = {
+            "channels_last": Stepper(copy.deepcopy(model), stage, batch, clip, precision, device),
+            "contiguous": Stepper(with_contiguous_filters(model), stage, batch, clip, precision, device),
+        }
+        _, _, best = interleaved(steppers, repeat)
+        rows.append(
+            {
+                "job": job,
+                "stage": stage,
+                "precision": precision,
+                "filters_channels_last_s": round(best["channels_last"], 4),
+                "filters_contiguous_s": round(best["contiguous"], 4),
+                "speedup_of_channels_last": round(best["contiguous"] / best["channels_last"], 3),
+            }
+        )
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--jobs", nargs="+", choices=JOBS, default=JOBS)
@@ -221,11 +258,19 @@ def main() -> None:
     parser.add_argument(
         "--precisions", nargs="+", choices=PRECISIONS, default=list(PRECISIONS), help="which to time (default both)"
     )
+    parser.add_argument(
+        "--filter-layouts",
+        action="store_true",
+        help="channels-last filters (the code's) against NCHW ones, in the first precision asked for",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     precisions = tuple(p for p in PRECISIONS if p in args.precisions)
-    rows = [row for job in args.jobs for row in measure(job, args.repeat, device, precisions)]
+    if args.filter_layouts:
+        rows = [row for job in args.jobs for row in measure_filter_layouts(job, args.repeat, device, precisions[0])]
+    else:
+        rows = [row for job in args.jobs for row in measure(job, args.repeat, device, precisions)]
     out = {
         "benchmark": "precision",
         "torch": torch.__version__,
@@ -238,6 +283,7 @@ def main() -> None:
         "onednn_max_cpu_isa": os.environ.get("ONEDNN_MAX_CPU_ISA"),
         "repeat": args.repeat,
         "precisions": list(precisions),
+        "filter_layouts": args.filter_layouts,
         "results": rows,
     }
     if device.type == "cuda":

@@ -3,7 +3,7 @@ the catch predictor and a policy through the physics simulator, side by side wit
 
 from __future__ import annotations
 
-from bench_run import run_bench
+from bench_run import BENCH, run_bench
 
 JOBS = ["catching/vae_lstm", "catch_predictor", "policy/physics", "policy/vae_lstm"]  # the cheap ones
 
@@ -32,6 +32,52 @@ def test_precision_benchmark_times_float32_alone_when_asked():
     (row,) = out["results"]
     assert row["float32_s"] > 0 and row["first_loss"] > 0
     assert "bfloat16_s" not in row and "speedup" not in row
+
+
+def test_precision_benchmark_compares_the_filter_layouts_when_asked():
+    """--filter-layouts: each stage with the code's channels-last filters beside NCHW ones."""
+    out = run_bench(
+        "precision.py",
+        "--jobs",
+        "catching/vae_lstm",
+        "catch_predictor",
+        "--repeat",
+        "1",
+        "--precisions",
+        "float32",
+        "--filter-layouts",
+    )
+    assert out["filter_layouts"] is True
+    assert [(r["job"], r["stage"]) for r in out["results"]] == [
+        ("catching/vae_lstm", "vae"),
+        ("catching/vae_lstm", "lstm"),
+        ("catch_predictor", "catch"),
+    ]
+    for r in out["results"]:
+        assert r["precision"] == "float32"
+        assert r["filters_channels_last_s"] > 0 and r["filters_contiguous_s"] > 0
+        assert r["speedup_of_channels_last"] == round(r["filters_contiguous_s"] / r["filters_channels_last_s"], 3)
+
+
+def test_contiguous_filters_copy_is_nchw_and_leaves_the_model_as_built(monkeypatch):
+    import importlib
+
+    import torch
+
+    from nfwm.models.catch_predictor import FrameEncoder
+
+    monkeypatch.syspath_prepend(str(BENCH))
+    with_contiguous_filters = importlib.import_module("precision").with_contiguous_filters
+
+    encoder = FrameEncoder((1, 23, 60), channels=[8, 16], feature_dim=32)
+    copy = with_contiguous_filters(encoder)
+    convs = [m for m in encoder.modules() if isinstance(m, torch.nn.Conv2d)]
+    copied = [m for m in copy.modules() if isinstance(m, torch.nn.Conv2d)]
+    # The first layer's filters (1 input channel) are both layouts at once; the second is channels-last.
+    assert not convs[1].weight.is_contiguous() and convs[1].weight.is_contiguous(memory_format=torch.channels_last)
+    assert all(m.weight.is_contiguous() for m in copied)
+    x = torch.rand(4, 1, 23, 60)
+    torch.testing.assert_close(copy(x), encoder(x), rtol=1e-5, atol=1e-6)
 
 
 def test_replay_benchmark_times_each_world_model_in_both_precisions():
