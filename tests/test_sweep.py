@@ -5,6 +5,7 @@ records each invocation, trains in steps it checkpoints on SIGTERM/SIGUSR2 (exit
 resumes from that checkpoint, and writes metrics.json last, atomically.
 """
 
+import importlib
 import json
 import pickle
 import signal
@@ -293,6 +294,31 @@ def test_runs_every_run_then_skips_finished_ones(setup):
     again = run_sweep(setup, jobs=2)
     assert again.returncode == 0 and set(again.statuses.values()) == {"finished"}
     assert len(calls_of(setup["calls"])) == 3
+
+
+@pytest.mark.parametrize("amx", [True, False])
+def test_sweep_says_which_arithmetic_its_runs_train_in_and_why(setup, capsys, monkeypatch, amx):
+    # train.precision="auto": bfloat16 on a CPU with AMX tiles; without them float32, and the line
+    # says that the runs then take several times as long.
+    monkeypatch.setattr("nfwm.precision.cpu_has_amx", lambda: amx)
+    monkeypatch.setattr(importlib.import_module("nfwm.sweep.reproduce"), "cpu_has_amx", lambda: amx)
+    result = run_sweep(setup, jobs=2, overrides=[*setup["overrides"], 'train.precision="auto"'])
+    assert result.returncode == 0
+    out = capsys.readouterr().out
+    start = read_jsonl(setup["runs"] / "sweep.jsonl")[0]
+    assert start["event"] == "sweep_start"
+    assert start["arithmetic"]["cpu_has_amx"] is amx
+    if amx:
+        assert start["arithmetic"]["precisions"] == ["bfloat16"]
+        assert "training arithmetic: bfloat16 (train.precision=auto: bfloat16 autocast, as this CPU has AMX" in out
+    else:
+        assert start["arithmetic"]["precisions"] == ["float32"]
+        assert "training arithmetic: float32 (train.precision=auto keeps float32: this CPU has no AMX tiles" in out
+        assert "several times as long" in out
+    # With nothing left to run, no line.
+    capsys.readouterr()
+    run_sweep(setup, jobs=2, overrides=[*setup["overrides"], 'train.precision="auto"'])
+    assert "training arithmetic" not in capsys.readouterr().out
 
 
 def test_failed_run_is_reported_and_the_others_still_run(setup, capsys):

@@ -16,6 +16,7 @@ from ..config import load_preset, parse_override, resolve
 from ..experiments import check_buildable, is_finished
 from ..io import NfwmError
 from ..models import MODELS
+from ..precision import cpu_has_amx, resolve_device, resolve_precision
 from .grid import _NAME, _describe, grid
 from .jobs import INTERRUPTED, _Context, _usable_cpus
 from .local import _run_local
@@ -111,8 +112,9 @@ def reproduce(
     threads = _run_threads(overrides, executor, jobs, slurm)
     # Every run's config resolved here first: a typo in an override or the preset fails
     # now, in one line, instead of once per run in its train.log.
-    for spec in specs:
-        check_buildable(resolve(preset, spec.experiment, spec.world, spec.model, spec.seed, overrides))
+    configs = [resolve(preset, s.experiment, s.world, s.model, s.seed, overrides) for s in specs]
+    for cfg in configs:
+        check_buildable(cfg)
 
     runs = Path(runs_dir).resolve()
     runs.mkdir(parents=True, exist_ok=True)
@@ -127,7 +129,10 @@ def reproduce(
         f"sweep of preset {preset}: {len(specs)} runs in {runs}, {len(finished)} finished, {len(todo)} to run"
         + (f" ({jobs or 1} at a time, {threads} thread(s) each)" if executor == "local" and todo else "")
     )
-    ctx.log(_sweep_start_event(preset, executor, jobs, specs, finished, todo, overrides))
+    arithmetic = _arithmetic(configs, device) if executor == "local" and todo else None
+    if arithmetic:
+        print(arithmetic["line"])
+    ctx.log({**_sweep_start_event(preset, executor, jobs, specs, finished, todo, overrides), "arithmetic": arithmetic})
     t0 = time.monotonic()
     statuses = {s.key: "finished" for s in finished}
     stopped = 0
@@ -168,6 +173,27 @@ def _run_threads(overrides: list, executor: str, jobs: int | None, slurm: SlurmO
     if user_threads is None:
         overrides.insert(0, f"train.threads={threads}")
     return threads
+
+
+def _arithmetic(configs, device: str | None) -> dict:
+    """The arithmetic the local runs train in ({"precisions", "cpu_has_amx", "line"}), and why: with
+    train.precision "auto", bfloat16 on a CPU with AMX tiles and float32 elsewhere, where the runs
+    take several times as long (docs/performance.md, section 7)."""
+    precisions = sorted(
+        {resolve_precision(c.train.precision, resolve_device(device or c.train.device)) for c in configs}
+    )
+    on_cpu = any(resolve_device(device or c.train.device).type == "cpu" for c in configs)
+    auto_on_cpu = on_cpu and any(c.train.precision == "auto" for c in configs)
+    amx = cpu_has_amx() if on_cpu else None
+    line = f"training arithmetic: {' and '.join(precisions)}"
+    if auto_on_cpu and amx:
+        line += " (train.precision=auto: bfloat16 autocast, as this CPU has AMX tiles)"
+    elif auto_on_cpu:
+        line += (
+            " (train.precision=auto keeps float32: this CPU has no AMX tiles, so bfloat16 would be emulated;"
+            " the runs take several times as long as on a CPU with them, docs/performance.md section 7)"
+        )
+    return {"precisions": precisions, "cpu_has_amx": amx, "line": line}
 
 
 def _sweep_start_event(preset, executor: str, jobs: int | None, specs, finished, todo, overrides) -> dict:
