@@ -129,7 +129,8 @@ def reproduce(
         f"sweep of preset {preset}: {len(specs)} runs in {runs}, {len(finished)} finished, {len(todo)} to run"
         + (f" ({jobs or 1} at a time, {threads} thread(s) each)" if executor == "local" and todo else "")
     )
-    arithmetic = _arithmetic(configs, device) if executor == "local" and todo else None
+    config_of = {s.key: cfg for s, cfg in zip(specs, configs)}
+    arithmetic = _arithmetic([config_of[s.key] for s in todo], device) if executor == "local" and todo else None
     if arithmetic:
         print(arithmetic["line"])
     ctx.log({**_sweep_start_event(preset, executor, jobs, specs, finished, todo, overrides), "arithmetic": arithmetic})
