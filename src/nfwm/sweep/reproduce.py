@@ -180,10 +180,9 @@ def _arithmetic(configs, device: str | None) -> dict:
     """The arithmetic the local runs train in ({"precisions", "cpu_has_amx", "line"}), and why: with
     train.precision "auto", bfloat16 on a CPU with AMX tiles and float32 elsewhere, where the runs
     take several times as long (docs/performance.md, section 7)."""
-    precisions = sorted(
-        {resolve_precision(c.train.precision, resolve_device(device or c.train.device)) for c in configs}
-    )
-    on_cpu = any(resolve_device(device or c.train.device).type == "cpu" for c in configs)
+    devices = [resolve_device(device or c.train.device) for c in configs]
+    precisions = sorted({resolve_precision(c.train.precision, d) for c, d in zip(configs, devices)})
+    on_cpu = any(d.type == "cpu" for d in devices)
     auto_on_cpu = on_cpu and any(c.train.precision == "auto" for c in configs)
     amx = cpu_has_amx() if on_cpu else None
     line = f"training arithmetic: {' and '.join(precisions)}"
