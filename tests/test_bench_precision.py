@@ -3,6 +3,8 @@ the catch predictor and a policy through the physics simulator, side by side wit
 
 from __future__ import annotations
 
+import pytest
+
 from bench_run import BENCH, run_bench
 
 JOBS = ["catching/vae_lstm", "catch_predictor", "policy/physics", "policy/vae_lstm"]  # the cheap ones
@@ -56,7 +58,10 @@ def test_precision_benchmark_compares_the_filter_layouts_when_asked():
     for r in out["results"]:
         assert r["precision"] == "float32"
         assert r["filters_channels_last_s"] > 0 and r["filters_contiguous_s"] > 0
-        assert r["speedup_of_channels_last"] == round(r["filters_contiguous_s"] / r["filters_channels_last_s"], 3)
+        # The ratio is of the unrounded times; the seconds are printed to 4 decimals (as in
+        # test_bench_physics_compile, the ratio of the printed seconds agrees to 1%).
+        ratio = r["filters_contiguous_s"] / r["filters_channels_last_s"]
+        assert r["speedup_of_channels_last"] == pytest.approx(ratio, rel=0.01)
 
 
 def test_contiguous_filters_copy_is_nchw_and_leaves_the_model_as_built(monkeypatch):
