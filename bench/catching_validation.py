@@ -12,12 +12,16 @@ measurement (and the settings).
     python bench/catching_validation.py physics --sigma 0.3 --batch 16 --steps 600 --every 150
     # a policy inside a trained world model, scored by a catch predictor trained here
     python bench/catching_validation.py policy --run RUN --target soft_catch --batch 16 --steps 300
+    # every policy restart of a finished catching run (`--set extra.policy.restarts=N`) on the
+    # validation episodes, beside the imagined P(catch) the run chose its restart by
+    python bench/catching_validation.py restarts --run RUN --val-episodes 400
 
 RUN is a catching run directory of `nfwm train --experiment catching --preset quick`
-(only its world_model/ stage is read; a world model alone is trained with
-`--set extra.catch_predictor.steps=1 --set extra.policy.steps=1`). The world is the quick
-preset's arm (23 x 60, dt 0.02 s, 2 substeps, 24-step episodes); the optimiser is Adam
-with 10 warmup steps and a cosine decay, gradient clip 1.0, one thread.
+(`restarts` reads its metrics.json and policy stages, the others its world_model/ stage only;
+a world model alone is trained with `--set extra.catch_predictor.steps=1 --set
+extra.policy.steps=1`). The world is the quick preset's arm (23 x 60, dt 0.02 s, 2 substeps,
+24-step episodes; `restarts` takes the run's own); the optimiser is Adam with 10 warmup steps
+and a cosine decay, gradient clip 1.0, one thread.
 """
 
 from __future__ import annotations
@@ -30,7 +34,9 @@ import time
 import torch
 
 from nfwm import checkpoint
+from nfwm.api import load_run
 from nfwm.experiments import catching as C
+from nfwm.io import read_jsonl
 from nfwm.models import build_model
 from nfwm.models.catch_predictor import CatchPredictor
 from nfwm.models.policy import PhysicsSimulator, Policy, PolicyController, PolicyTrainer, WorldModelSimulator
@@ -97,11 +103,54 @@ def train_policy(
             )
 
 
+def restarts(run_dir: str, n_episodes: int, val_seed: int, emit) -> None:
+    """One line per policy restart of a finished catching run: its real catch rate on `n_episodes`
+    validation episodes (seed `val_seed`) and on the run's evaluation episodes (its stage's last
+    evaluation), beside the imagined P(catch) on held-out training starts that chose among them;
+    then one line comparing the first restart (what `restarts = 1` keeps) with the chosen one."""
+    run = load_run(run_dir)
+    if run.metrics is None or not run.metrics.get("policy"):
+        raise SystemExit(f"{run_dir} is not a finished catching run (no policy in metrics.json): finish it first")
+    world = make_world("arm", **run.config.data.world)
+    n_obs, hold = run.config.data.n_observed, C.hold_command(world.params)
+    starts = C.evaluation_starts(world, n_episodes, seed=val_seed)
+    po, rows = run.metrics["policy"], []
+    ident = {"model": run.config.model.name, "seed": run.config.seed, "val_episodes": n_episodes}
+    for r, summary in enumerate(po["restarts"]):
+        stage = f"{run_dir}/{summary['dir']}"
+        policy = checkpoint.build(checkpoint.read(f"{stage}/{checkpoint.FILENAME}"), "cpu")
+        deployed = C.deploy(world, PolicyController(policy, hold, n_obs), starts)
+        evals = [row["eval"] for row in read_jsonl(f"{stage}/metrics.jsonl") if "eval" in row]
+        rows.append(
+            {
+                **ident,
+                "restart": r,
+                "chosen": r == po["chosen_restart"],
+                "selection_value": round(summary["selection_value"], 4),
+                "val_catch_rate": C.catch_rate(deployed),
+                "eval_catch_rate": evals[-1]["real_catch_rate"],
+                "action_diversity": round(C.action_diversity(deployed.motors, n_obs), 4),
+            }
+        )
+        emit(rows[-1])
+    chosen = rows[po["chosen_restart"]]
+    emit(
+        {
+            **ident,
+            "restarts": len(rows),
+            "val_first": rows[0]["val_catch_rate"],
+            "val_chosen": chosen["val_catch_rate"],
+            "val_best": max(row["val_catch_rate"] for row in rows),
+            "chose_best_on_val": chosen["val_catch_rate"] == max(row["val_catch_rate"] for row in rows),
+        }
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=("catch-predictor", "physics", "policy"))
+    ap.add_argument("what", choices=("catch-predictor", "physics", "policy", "restarts"))
     ap.add_argument("--world-model", help="catch-predictor: a world model checkpoint")
-    ap.add_argument("--run", help="policy: a catching run directory with world_model/checkpoint.pt")
+    ap.add_argument("--run", help="policy, restarts: a catching run directory")
     ap.add_argument("--episodes", type=int, default=1024, help="exploratory episodes the catch predictor trains on")
     ap.add_argument("--cp-steps", type=int, default=2000, help="catch predictor steps (policy)")
     ap.add_argument("--target", choices=("caught", "soft_catch"), default="soft_catch")
@@ -110,7 +159,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--every", type=int, default=100)
-    ap.add_argument("--val-seed", type=int, default=777_777)
+    ap.add_argument("--val-seed", type=int, default=C.VALIDATION_EPISODES_SEED)
+    ap.add_argument("--val-episodes", type=int, default=400, help="restarts: validation episodes per policy")
     ap.add_argument("--policy-seed", type=int, default=1, help="seed of the policy's initialisation")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
@@ -122,6 +172,9 @@ def main() -> None:
         print(json.dumps({**settings, **row}), flush=True)
 
     cs = C.CatchPredictorSettings()
+    if args.what == "restarts":
+        restarts(args.run, args.val_episodes, args.val_seed, emit)
+        return
     if args.what == "catch-predictor":
         wm = load_world_model(args.world_model, world)
         train = C.exploratory_episodes(world, args.episodes, 11, N_OBS, cs)

@@ -6,13 +6,15 @@ The tiny arm, models and preset are those of tests/catching_tiny.py (see tests/t
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from catching_tiny import WORLD, tiny_config
+from catching_tiny import ROOT, WORLD, tiny_config
 from nfwm import checkpoint
 from nfwm.data import EVAL_EPISODES_SEED
 from nfwm.experiments import catching
@@ -204,6 +206,41 @@ def test_restarts_keep_the_policy_with_the_best_imagined_value(tmp_path, cache):
     one = checkpoint.read(tmp_path / "single" / "policy" / "checkpoint.pt")["model_state"]
     assert torch.equal(one["policy.head.weight"], states[0]["policy.head.weight"])
     assert single["policy"]["chosen_restart"] == 0
+
+
+def test_bench_restarts_deploys_every_restart_on_validation_episodes(tmp_path, cache):
+    cfg = tiny_config("physics", ["extra.policy.restarts=2", "extra.policy.selection_starts=4"])
+    out = catching.run(cfg, tmp_path / "run", progress=False)
+
+    def bench(*args: str) -> list[dict]:
+        proc = subprocess.run(
+            [
+                sys.executable,
+                str(ROOT / "bench" / "catching_validation.py"),
+                "restarts",
+                "--run",
+                str(tmp_path / "run"),
+                *args,
+            ],
+            capture_output=True,
+            text=True,
+            cwd=ROOT / "bench",
+            timeout=300,
+        )
+        assert proc.returncode == 0, proc.stderr
+        return [json.loads(line) for line in proc.stdout.splitlines()]
+
+    # On the run's own evaluation episodes each restart's rate is its stage's last evaluation,
+    # and the chosen one's the run's catch rate.
+    *rows, summary = bench("--val-seed", str(EVAL_EPISODES_SEED), "--val-episodes", "6")
+    assert [r["restart"] for r in rows] == [0, 1]
+    assert [r["chosen"] for r in rows] == [r == out["policy"]["chosen_restart"] for r in (0, 1)]
+    assert all(r["val_catch_rate"] == r["eval_catch_rate"] for r in rows)
+    assert summary["val_chosen"] == out["catch_rate"] and summary["val_first"] == rows[0]["val_catch_rate"]
+    # The validation episodes are other starts: their rates are multiples of 1/40.
+    *rows, summary = bench("--val-episodes", "40")
+    assert all(round(r["val_catch_rate"] * 40, 6).is_integer() for r in rows)
+    assert summary["val_best"] == max(r["val_catch_rate"] for r in rows)
 
 
 def test_physics_predictor_is_the_papers_physics_baseline_scored_by_a_predictor_on_real_frames(tmp_path, cache):
