@@ -115,7 +115,13 @@ def restarts(run_dir: str, n_episodes: int, val_seed: int, emit) -> None:
     n_obs, hold = run.config.data.n_observed, C.hold_command(world.params)
     starts = C.evaluation_starts(world, n_episodes, seed=val_seed)
     po, rows = run.metrics["policy"], []
-    ident = {"model": run.config.model.name, "seed": run.config.seed, "val_episodes": n_episodes}
+    ident = {
+        "run": run_dir,
+        "model": run.config.model.name,
+        "seed": run.config.seed,
+        "val_seed": val_seed,
+        "val_episodes": n_episodes,
+    }
     for r, summary in enumerate(po["restarts"]):
         stage = f"{run_dir}/{summary['dir']}"
         policy = checkpoint.build(checkpoint.read(f"{stage}/{checkpoint.FILENAME}"), "cpu")
@@ -127,8 +133,8 @@ def restarts(run_dir: str, n_episodes: int, val_seed: int, emit) -> None:
                 "restart": r,
                 "chosen": r == po["chosen_restart"],
                 "selection_value": round(summary["selection_value"], 4),
-                "val_catch_rate": C.catch_rate(deployed),
-                "eval_catch_rate": evals[-1]["real_catch_rate"],
+                "val_catch_rate": round(C.catch_rate(deployed), 4),
+                "eval_catch_rate": round(evals[-1]["real_catch_rate"], 4),
                 "action_diversity": round(C.action_diversity(deployed.motors, n_obs), 4),
             }
         )
@@ -172,8 +178,8 @@ def main() -> None:
         print(json.dumps({**settings, **row}), flush=True)
 
     cs = C.CatchPredictorSettings()
-    if args.what == "restarts":
-        restarts(args.run, args.val_episodes, args.val_seed, emit)
+    if args.what == "restarts":  # its own arguments only
+        restarts(args.run, args.val_episodes, args.val_seed, lambda row: print(json.dumps(row), flush=True))
         return
     if args.what == "catch-predictor":
         wm = load_world_model(args.world_model, world)

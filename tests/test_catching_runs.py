@@ -236,8 +236,8 @@ def test_bench_restarts_deploys_every_restart_on_validation_episodes(tmp_path, c
     assert [r["restart"] for r in rows] == [0, 1]
     assert [r["chosen"] for r in rows] == [r == out["policy"]["chosen_restart"] for r in (0, 1)]
     assert all(r["val_catch_rate"] == r["eval_catch_rate"] for r in rows)
-    assert summary["val_chosen"] == out["catch_rate"] and summary["val_first"] == rows[0]["val_catch_rate"]
-    # The validation episodes are other starts: their rates are multiples of 1/40.
+    assert summary["val_chosen"] == round(out["catch_rate"], 4) and summary["val_first"] == rows[0]["val_catch_rate"]
+    # The validation episodes are other starts: their rates (4 decimals) are multiples of 1/40.
     *rows, summary = bench("--val-episodes", "40")
     assert all(round(r["val_catch_rate"] * 40, 6).is_integer() for r in rows)
     assert summary["val_best"] == max(r["val_catch_rate"] for r in rows)
