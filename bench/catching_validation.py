@@ -34,7 +34,7 @@ import time
 import torch
 
 from nfwm import checkpoint
-from nfwm.api import load_run
+from nfwm.api import from_pretrained, load_run
 from nfwm.experiments import catching as C
 from nfwm.io import read_jsonl
 from nfwm.models import build_model
@@ -124,7 +124,7 @@ def restarts(run_dir: str, n_episodes: int, val_seed: int, emit) -> None:
     }
     for r, summary in enumerate(po["restarts"]):
         stage = f"{run_dir}/{summary['dir']}"
-        policy = checkpoint.build(checkpoint.read(f"{stage}/{checkpoint.FILENAME}"), "cpu")
+        policy = from_pretrained(stage)
         deployed = C.deploy(world, PolicyController(policy, hold, n_obs), starts)
         evals = [row["eval"] for row in read_jsonl(f"{stage}/metrics.jsonl") if "eval" in row]
         rows.append(
@@ -139,15 +139,15 @@ def restarts(run_dir: str, n_episodes: int, val_seed: int, emit) -> None:
             }
         )
         emit(rows[-1])
-    chosen = rows[po["chosen_restart"]]
+    chosen, best = rows[po["chosen_restart"]], max(row["val_catch_rate"] for row in rows)
     emit(
         {
             **ident,
             "restarts": len(rows),
             "val_first": rows[0]["val_catch_rate"],
             "val_chosen": chosen["val_catch_rate"],
-            "val_best": max(row["val_catch_rate"] for row in rows),
-            "chose_best_on_val": chosen["val_catch_rate"] == max(row["val_catch_rate"] for row in rows),
+            "val_best": best,
+            "chose_best_on_val": chosen["val_catch_rate"] == best,
         }
     )
 

@@ -6,15 +6,14 @@ The tiny arm, models and preset are those of tests/catching_tiny.py (see tests/t
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from catching_tiny import ROOT, WORLD, tiny_config
+from bench_run import run_bench_lines
+from catching_tiny import WORLD, tiny_config
 from nfwm import checkpoint
 from nfwm.data import EVAL_EPISODES_SEED
 from nfwm.experiments import catching
@@ -213,22 +212,7 @@ def test_bench_restarts_deploys_every_restart_on_validation_episodes(tmp_path, c
     out = catching.run(cfg, tmp_path / "run", progress=False)
 
     def bench(*args: str) -> list[dict]:
-        proc = subprocess.run(
-            [
-                sys.executable,
-                str(ROOT / "bench" / "catching_validation.py"),
-                "restarts",
-                "--run",
-                str(tmp_path / "run"),
-                *args,
-            ],
-            capture_output=True,
-            text=True,
-            cwd=ROOT / "bench",
-            timeout=300,
-        )
-        assert proc.returncode == 0, proc.stderr
-        return [json.loads(line) for line in proc.stdout.splitlines()]
+        return run_bench_lines("catching_validation.py", "restarts", "--run", str(tmp_path / "run"), *args, timeout=300)
 
     # On the run's own evaluation episodes each restart's rate is its stage's last evaluation,
     # and the chosen one's the run's catch rate.
