@@ -331,6 +331,26 @@ def test_signal_checkpoints_the_current_step_and_resumes_exactly(tmp_path_factor
     assert metric_lines(run) == ref_lines
 
 
+def test_stop_at_step_checkpoints_there_and_a_later_fit_goes_on_exactly(tmp_path, ref_default):
+    ref_weights, ref_lines = ref_default
+    model = make_model()
+    out = fit(model, tiny_cfg(), tmp_path, make_data(), progress=False, stop_at_step=23)
+    assert not out["complete"] and model.calls == 23
+    saved = checkpoint.read(tmp_path / "checkpoint.pt")
+    assert saved["step"] == 23 and not saved["complete"]
+    # A checkpoint at or past the step returns at once, its weights loaded.
+    again = make_model()
+    assert not fit(again, tiny_cfg(), tmp_path, make_data(), progress=False, stop_at_step=20)["complete"]
+    assert again.calls == 0 and torch.equal(again.lateral.weight, model.lateral.weight)
+    resumed = make_model()
+    out = fit(resumed, tiny_cfg(), tmp_path, make_data(), progress=False)
+    assert out["complete"] and resumed.calls == 40 - 23
+    assert_same_weights(resumed.state_dict(), ref_weights)
+    assert metric_lines(tmp_path) == ref_lines
+    with pytest.raises(NfwmError, match="stop_at_step must be an integer >= 1"):
+        fit(make_model(), tiny_cfg(), tmp_path / "other", make_data(), progress=False, stop_at_step=0)
+
+
 def test_resume_truncates_metrics_logged_after_the_checkpoint(tmp_path, ref_default):
     _, ref_lines = ref_default
     model = make_model()

@@ -282,6 +282,7 @@ def fit(
     progress: bool = True,
     validation=None,
     stage_cache: str | Path | None = None,
+    stop_at_step: int | None = None,
 ) -> dict:
     """Train every stage of `model` (resuming from run_dir/checkpoint.pt); returns the final logs.
 
@@ -292,12 +293,19 @@ def fit(
     first stage with other models (`model.shared_stage`) keeps it there at the end of that stage,
     and a fresh run starts from a matching one instead of training it (its summary then names
     the entry under "shared"). None: neither.
+    stop_at_step: stop once the fit's global step reaches this, with a checkpoint there, as a run
+    killed at that step stops: the summary is not complete, and a later fit without it goes on to
+    the same weights as one that never stopped. A checkpoint at or past it returns at once.
 
     Returns {"stages": {stage: {"final_loss", "steps", "target_steps", "wall_s", "eval", "goal"}},
     "wall_s", "resumed", "complete": True, "eval": the last evaluation or None}; "goal" lists every
     check of the stage's goal ({"step", "measure", "value", "target", "met"}), empty without one.
     """
     cfg = from_dict(to_dict(cfg), source="the config passed to fit")  # types and ranges, for hand-built configs
+    if stop_at_step is not None and (
+        isinstance(stop_at_step, bool) or not isinstance(stop_at_step, int) or stop_at_step < 1
+    ):
+        raise NfwmError(f"fit: stop_at_step must be an integer >= 1 or None, got {stop_at_step!r}")
     t = cfg.train
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -336,6 +344,9 @@ def fit(
             model.load_state_dict(state["model_state"])
             if state["complete"]:
                 return {**state["summary"], "resumed": True}
+            at = global_step(state["summary"], stages, state["stage_index"], state["step"])
+            if stop_at_step is not None and at >= stop_at_step:
+                return {**state["summary"], "resumed": True}
             set_rng_state(state["rng"])
             truncate_metrics(metrics_path, state["stage_index"], state["step"])
         else:
@@ -368,6 +379,7 @@ def fit(
                 log,
                 writer,
                 share,
+                stop_at_step,
             )
             if guard.pending is not None:  # arrived after the last step: the checkpoint is complete
                 raise TrainingInterrupted(guard.pending, ckpt_path, stages[-1], summary["stages"][stages[-1]]["steps"])
@@ -536,7 +548,7 @@ def _goal_check(model, stage: str, step: int, validation, t: TrainConfig, target
 
 
 def _train(
-    model, cfg, stages, frames, motors, device, state, guard, eval_fn, validation, progress, log, writer, share
+    model, cfg, stages, frames, motors, device, state, guard, eval_fn, validation, progress, log, writer, share, stop_at
 ) -> dict:
     t, n_obs, ckpt_path = cfg.train, cfg.data.n_observed, writer.path
     summary = dict(state["summary"]) if state else {"stages": {}, "wall_s": 0.0, "complete": False, "eval": None}
@@ -603,11 +615,13 @@ def _train(
                         "goal": goals,
                     }
                 bar.update(1)
+                stop_now = stop_at is not None and offset + step >= stop_at
 
                 if (
                     end_of_block
                     or (t.checkpoint_every > 0 and step % t.checkpoint_every == 0)
                     or guard.pending is not None
+                    or stop_now
                 ):
                     toc = time.perf_counter()
                     wall, stage_wall, tic = wall + toc - tic, stage_wall + toc - tic, toc
@@ -621,6 +635,8 @@ def _train(
                         share()  # the end of a first stage that other models train the same way
                     if guard.pending is not None and not complete:
                         raise TrainingInterrupted(guard.pending, ckpt_path, stage, step)
+                if stop_now and not summary["complete"]:
+                    return summary
         finally:
             bar.close()
             for p, flag in flags.items():
