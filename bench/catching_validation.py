@@ -15,6 +15,9 @@ measurement (and the settings).
     # every policy restart of a finished catching run (`--set extra.policy.restarts=N`) on the
     # validation episodes, beside the imagined P(catch) the run chose its restart by
     python bench/catching_validation.py restarts --run RUN --val-episodes 400
+    # which restart `policy.select_at_step` would keep on finished runs, from their logs alone,
+    # beside the one they kept
+    python bench/catching_validation.py early-selection --run RUN [RUN ...] --at 100 200 300
 
 RUN is a catching run directory of `nfwm train --experiment catching --preset quick`
 (`restarts` reads its metrics.json and policy stages, the others its world_model/ stage only;
@@ -30,6 +33,7 @@ import argparse
 import json
 import math
 import time
+from pathlib import Path
 
 import torch
 
@@ -132,7 +136,8 @@ def restarts(run_dir: str, n_episodes: int, val_seed: int, emit) -> None:
                 **ident,
                 "restart": r,
                 "chosen": r == po["chosen_restart"],
-                "selection_value": round(summary["selection_value"], 4),
+                "selection_value": None if summary["selection_value"] is None else round(summary["selection_value"], 4),
+                "stopped_at": summary.get("stopped_at"),
                 "val_catch_rate": round(C.catch_rate(deployed), 4),
                 "eval_catch_rate": round(evals[-1]["real_catch_rate"], 4),
                 "action_diversity": round(C.action_diversity(deployed.motors, n_obs), 4),
@@ -152,11 +157,47 @@ def restarts(run_dir: str, n_episodes: int, val_seed: int, emit) -> None:
     )
 
 
+def early_selection(run_dirs: list[str], at_steps: list[int], window: int, emit) -> None:
+    """Which restart `policy.select_at_step = k` (`select_window` = window) would keep, for each k,
+    on finished catching runs whose restarts all trained to the end: from the restarts' logs alone
+    (`catching.early_value`), beside the restart the held-out imagined P(catch) kept. Where the two
+    agree, the run with the early choice keeps the same policy, to every digit. One line per run
+    and k, then one per k."""
+    agree = {k: [] for k in at_steps}
+    for run_dir in run_dirs:
+        run = load_run(run_dir)
+        po = (run.metrics or {}).get("policy")
+        if not po or len(po["restarts"]) < 2 or any(r.get("stopped_at") for r in po["restarts"]):
+            raise SystemExit(f"{run_dir}: not a finished catching run whose restarts all trained to the end")
+        for k in at_steps:
+            values = [C.early_value(Path(run_dir) / r["dir"], k, window) for r in po["restarts"]]
+            early = max(range(len(values)), key=values.__getitem__)
+            agree[k].append(early == po["chosen_restart"])
+            emit(
+                {
+                    "run": run_dir,
+                    "model": run.config.model.name,
+                    "seed": run.config.seed,
+                    "select_at_step": k,
+                    "select_window": window,
+                    "early_values": [round(v, 4) for v in values],
+                    "early_choice": early,
+                    "selection_values": [round(r["selection_value"], 4) for r in po["restarts"]],
+                    "held_out_choice": po["chosen_restart"],
+                    "agree": agree[k][-1],
+                }
+            )
+    for k in at_steps:
+        emit({"select_at_step": k, "select_window": window, "runs": len(agree[k]), "agree": sum(agree[k])})
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=("catch-predictor", "physics", "policy", "restarts"))
+    ap.add_argument("what", choices=("catch-predictor", "physics", "policy", "restarts", "early-selection"))
     ap.add_argument("--world-model", help="catch-predictor: a world model checkpoint")
-    ap.add_argument("--run", help="policy, restarts: a catching run directory")
+    ap.add_argument("--run", nargs="+", help="policy, restarts: a catching run directory; early-selection: one or more")
+    ap.add_argument("--at", type=int, nargs="+", default=[100, 200, 300], help="early-selection: select_at_step values")
+    ap.add_argument("--window", type=int, default=50, help="early-selection: select_window")
     ap.add_argument("--episodes", type=int, default=1024, help="exploratory episodes the catch predictor trains on")
     ap.add_argument("--cp-steps", type=int, default=2000, help="catch predictor steps (policy)")
     ap.add_argument("--target", choices=("caught", "soft_catch"), default="soft_catch")
@@ -178,8 +219,13 @@ def main() -> None:
         print(json.dumps({**settings, **row}), flush=True)
 
     cs = C.CatchPredictorSettings()
-    if args.what == "restarts":  # its own arguments only
-        restarts(args.run, args.val_episodes, args.val_seed, lambda row: print(json.dumps(row), flush=True))
+    if args.what in ("restarts", "early-selection"):  # their own arguments only
+        if args.what == "early-selection":
+            early_selection(args.run, args.at, args.window, lambda row: print(json.dumps(row), flush=True))
+            return
+        if len(args.run) != 1:
+            raise SystemExit("restarts: one --run")
+        restarts(args.run[0], args.val_episodes, args.val_seed, lambda row: print(json.dumps(row), flush=True))
         return
     if args.what == "catch-predictor":
         wm = load_world_model(args.world_model, world)
@@ -210,7 +256,7 @@ def main() -> None:
             soft_catch_fn=world.soft_catch_score,
         )
     else:
-        wm = load_world_model(f"{args.run}/world_model/checkpoint.pt", world)
+        wm = load_world_model(f"{args.run[0]}/world_model/checkpoint.pt", world)
         episodes = C.exploratory_episodes(world, args.episodes, 11, N_OBS, cs)
         cp = train_catch_predictor(
             world,

@@ -227,6 +227,54 @@ def test_bench_restarts_deploys_every_restart_on_validation_episodes(tmp_path, c
     assert summary["val_best"] == max(r["val_catch_rate"] for r in rows)
 
 
+def test_early_restart_choice_trains_on_only_the_restart_its_logs_pick_to_a_full_runs_weights(tmp_path, cache):
+    base = ["extra.policy.restarts=2", "extra.policy.selection_starts=4", "extra.policy.steps=4"]
+    full = catching.run(tiny_config("physics", base), tmp_path / "full", progress=False)
+    values = [catching.early_value(tmp_path / "full" / r["dir"], 2, 2) for r in full["policy"]["restarts"]]
+    pick = int(np.argmax(values))
+    early_cfg = tiny_config("physics", [*base, "extra.policy.select_at_step=2", "extra.policy.select_window=2"])
+    early = catching.run(early_cfg, tmp_path / "early", progress=False)
+    po = early["policy"]
+    assert po["chosen_restart"] == pick and [r["early_value"] for r in po["restarts"]] == values
+    assert [r["stopped_at"] for r in po["restarts"]] == [None if r == pick else 2 for r in (0, 1)]
+    assert [r["selection_value"] is not None for r in po["restarts"]] == [r == pick for r in (0, 1)]
+    dirs = [r["dir"] for r in full["policy"]["restarts"]]
+    for r, name in enumerate(dirs):
+        got = checkpoint.read(tmp_path / "early" / name / "checkpoint.pt")
+        assert (got["step"], got["complete"]) == ((4, True) if r == pick else (2, False))
+    # The kept restart's weights, curve and catch rate are those it has in the full run.
+    want = checkpoint.read(tmp_path / "full" / dirs[pick] / "checkpoint.pt")["model_state"]
+    got = checkpoint.read(tmp_path / "early" / dirs[pick] / "checkpoint.pt")["model_state"]
+    assert want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want)
+    full_evals = [row["eval"] for row in read_jsonl(tmp_path / "full" / dirs[pick] / "metrics.jsonl") if "eval" in row]
+    assert early["catch_rate"] == full_evals[-1]["real_catch_rate"]
+    # Run again: the stopped restart returns at once and the same restart is kept.
+    again = catching.run(early_cfg, tmp_path / "early", progress=False)
+    assert again["policy"]["chosen_restart"] == pick and again["catch_rate"] == early["catch_rate"]
+    # The bench's offline choice from the full run's logs is the one the early run made.
+    *rows, summary = run_bench_lines(
+        "catching_validation.py", "early-selection", "--run", str(tmp_path / "full"), "--at", "2", "--window", "2"
+    )
+    assert [r["early_choice"] for r in rows] == [pick] and rows[0]["early_values"] == [round(v, 4) for v in values]
+    assert rows[0]["agree"] == (pick == full["policy"]["chosen_restart"])
+    assert summary == {"select_at_step": 2, "select_window": 2, "runs": 1, "agree": int(rows[0]["agree"])}
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["extra.policy.select_at_step=4"],  # not before the last step
+        ["extra.policy.select_at_step=2", "extra.policy.select_window=3"],  # a window past the start
+        ["extra.policy.select_at_step=3", "extra.policy.select_window=2", "train.log_every=2"],  # not whole lines
+    ],
+)
+def test_an_early_restart_choice_outside_the_policys_steps_is_a_one_line_error(overrides):
+    cfg = tiny_config("physics", ["extra.policy.restarts=2", "extra.policy.steps=4", *overrides])
+    with pytest.raises(NfwmError, match="extra.policy.select_at_step=.* is invalid") as err:
+        catching.settings(cfg)
+    assert "\n" not in str(err.value)
+
+
 def test_physics_predictor_is_the_papers_physics_baseline_scored_by_a_predictor_on_real_frames(tmp_path, cache):
     out = catching.run(tiny_config("physics_predictor"), tmp_path / "run", progress=False)
     assert out["policy"]["scorer"] == "catch_predictor" and out["world_model"] is None

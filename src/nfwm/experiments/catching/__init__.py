@@ -79,7 +79,15 @@ from .data import (
     without_ball,
 )
 from .diagnostics import action_diversity, ball_probe, blind_mse, imagined_vs_real, policy_diagnostics, rollout_arrays
-from .policy import deploy_policy, imagined_catch_prob, policy_config, policy_kwargs, policy_stage, policy_summary
+from .policy import (
+    deploy_policy,
+    early_value,
+    imagined_catch_prob,
+    policy_config,
+    policy_kwargs,
+    policy_stage,
+    policy_summary,
+)
 from .predictor import auc, catch_accuracy, catch_predictor_config, catch_predictor_stage
 from .settings import (
     CATCH_TEST_SEED,
@@ -123,6 +131,7 @@ __all__ = [
     "check_config",
     "completed",
     "deploy",
+    "early_value",
     "episode_starts",
     "evaluation_starts",
     "exploratory_episodes",

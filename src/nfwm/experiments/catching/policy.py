@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 
 from ...config import RunConfig, config_hash
-from ...io import read_jsonl
+from ...io import NfwmError, read_jsonl
 from ...models import count_parameters
 from ...models.policy import Policy, PolicyController, PolicyTrainer
 from ...precision import autocast, resolve_precision
@@ -72,17 +72,39 @@ def imagined_catch_prob(
     return total / len(starts.frames)
 
 
+def early_value(stage_dir: Path, at_step: int, window: int) -> float:
+    """A restart's mean training catch value over its steps at_step - window + 1 .. at_step, from
+    its metrics.jsonl (each line the mean of the steps since the one before): what
+    `policy.select_at_step` compares, the same for a run that trained every restart to the end."""
+    rows = sorted((r for r in read_jsonl(stage_dir / "metrics.jsonl") if r["step"] <= at_step), key=lambda r: r["step"])
+    total, covered, previous = 0.0, 0, 0
+    for row in rows:
+        if row["step"] > at_step - window:
+            total += row["catch_value"] * (row["step"] - previous)
+            covered += row["step"] - previous
+        previous = row["step"]
+    if previous != at_step or covered != window:
+        raise NfwmError(
+            f"{stage_dir / 'metrics.jsonl'}: its lines do not cover steps {at_step - window + 1}..{at_step} "
+            f"(the early restart choice needs them): train the stage again from its checkpoint"
+        )
+    return total / window
+
+
 def policy_stage(
     cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, scorer, starts, run_dir: Path, device, progress
 ):
     """Stage 3: `policy.restarts` policies from different initialisations, each in its own stage
     directory (policy/, policy_restart1/, ...), and the one whose imagined catch probability on
     held-out training-distribution starts is highest, judged by the frozen simulator and scorer
-    alone (never by a real outcome). Returns (its trainer, its directory, a summary per restart)."""
+    alone (never by a real outcome). With `policy.select_at_step` every restart trains that many
+    steps and only the one with the highest recent training catch value (`early_value`) trains
+    on. Returns (its trainer, its directory, a summary per restart)."""
     n_obs, T, hold = cfg.data.n_observed, world.params.episode_steps, hold_command(world.params)
     precision = resolve_precision(po_cfg.train.precision, torch.device(device))  # the training steps'
     start_views = starts_of(world, starts, n_obs)
     select = episode_starts(world, ps.selection_starts, derive_seed(cfg.seed, "policy_select"), n_obs)
+    early = ps.select_at_step if ps.restarts > 1 else 0
 
     def real_rate(m: PolicyTrainer) -> dict:
         # The real rate and, from the same starts, what the frozen simulator and scorer expect:
@@ -94,7 +116,23 @@ def policy_stage(
             "imagined_catch_prob": imagined_catch_prob(m, start_views, n_obs, device, precision),
         }
 
-    best, summaries = None, []
+    def train(r: int, trainer: PolicyTrainer, stop_at_step: int | None) -> dict:
+        rcfg = po_cfg if r == 0 else dataclasses.replace(po_cfg, extra={**po_cfg.extra, "restart": r})
+        return run_stage(
+            trainer,
+            rcfg,
+            stage_dir_of(r),
+            lambda: episode_starts(world, ps.n_starts, derive_seed(cfg.seed, "policy_starts"), n_obs),
+            device,
+            real_rate,
+            progress,
+            stop_at_step=stop_at_step,
+        )
+
+    def stage_dir_of(r: int) -> Path:
+        return run_dir / ("policy" if r == 0 else f"policy_restart{r}")
+
+    trainers, summaries = [], []
     for r in range(ps.restarts):
         tags = ("policy", "init") if r == 0 else ("policy", "init", f"restart{r}")
         torch.manual_seed(derive_seed(cfg.seed, *tags))
@@ -113,26 +151,27 @@ def policy_stage(
             smoothness_reg=ps.smoothness_reg,
             soft_catch_log_fn=world.soft_catch_log_score,
         ).to(device)
-        rcfg = po_cfg if r == 0 else dataclasses.replace(po_cfg, extra={**po_cfg.extra, "restart": r})
-        stage_dir = run_dir / ("policy" if r == 0 else f"policy_restart{r}")
         initial = real_rate(trainer)  # the untrained policy (fit's curve starts after step 1)
-        log = run_stage(
-            trainer,
-            rcfg,
-            stage_dir,
-            lambda: episode_starts(world, ps.n_starts, derive_seed(cfg.seed, "policy_starts"), n_obs),
-            device,
-            real_rate,
-            progress,
-        )
-        trainer.eval()
-        value = imagined_catch_prob(trainer, select, n_obs, device, precision)
-        summaries.append({"dir": stage_dir.name, "selection_value": value, "initial": initial, "train": log})
-        if best is None or value > summaries[best[0]]["selection_value"]:
-            best = (r, trainer, stage_dir)
-    r, trainer, stage_dir = best
-    trainer.restart = r
-    return trainer, stage_dir, summaries
+        log = train(r, trainer, early or None)
+        summary = {"dir": stage_dir_of(r).name, "selection_value": None, "initial": initial, "train": log}
+        if early:
+            summary.update(early_value=early_value(stage_dir_of(r), early, ps.select_window), stopped_at=early)
+        else:
+            trainer.eval()
+            summary["selection_value"] = imagined_catch_prob(trainer, select, n_obs, device, precision)
+        trainers.append(trainer)
+        summaries.append(summary)
+    # max keeps the first of equal values.
+    if early:
+        best = max(range(ps.restarts), key=lambda r: summaries[r]["early_value"])
+        summaries[best].update(train=train(best, trainers[best], None), stopped_at=None)
+        trainers[best].eval()
+        summaries[best]["selection_value"] = imagined_catch_prob(trainers[best], select, n_obs, device, precision)
+    else:
+        best = max(range(ps.restarts), key=lambda r: summaries[r]["selection_value"])
+    trainer = trainers[best]
+    trainer.restart = best
+    return trainer, stage_dir_of(best), summaries
 
 
 @torch.no_grad()

@@ -105,6 +105,14 @@ class PolicySettings:
     probability on `selection_starts` held-out starts, by the frozen simulator and scorer alone."""
     selection_starts: int = 64
     """Held-out training-distribution episode starts (their own seed) the restarts are compared on."""
+    select_at_step: int = 0
+    """With restarts > 1, choose early: every restart trains this many of its `steps`, and only the
+    one whose mean training catch value over its last `select_window` of them is highest trains
+    on (its weights then the same as if every restart had trained all its steps). 0: every restart
+    trains all its steps and the imagined catch probability on `selection_starts` chooses."""
+    select_window: int = 50
+    """Steps, ending at `select_at_step`, whose mean training catch value the early choice compares
+    (a multiple of train.log_every: whole lines of the restarts' metrics.jsonl)."""
     segment_steps: int = 0
     """Recompute each run of this many time steps in the backward pass (0 = store all)."""
     objective: Literal["mean_prob", "mean_log_prob", "final_prob", "final_log_prob"] = "mean_prob"
@@ -177,10 +185,23 @@ def settings(cfg: RunConfig) -> CatchingSettings:
         ("extra.policy.hidden_dim", po.hidden_dim, 1),
         ("extra.policy.restarts", po.restarts, 1),
         ("extra.policy.selection_starts", po.selection_starts, 1),
+        ("extra.policy.select_at_step", po.select_at_step, 0),
+        ("extra.policy.select_window", po.select_window, 1),
     ]
     for key, value, minimum in checks:
         if value < minimum:
             raise NfwmError(f"{key}={value} is out of range: must be an integer >= {minimum}")
+    every = cfg.train.log_every
+    if po.select_at_step != 0 and not (
+        0 < po.select_window <= po.select_at_step < po.steps
+        and po.select_at_step % every == 0
+        and po.select_window % every == 0
+    ):
+        raise NfwmError(
+            f"extra.policy.select_at_step={po.select_at_step} with select_window={po.select_window} is invalid: "
+            f"need 0 < select_window <= select_at_step < policy.steps={po.steps}, both multiples of "
+            f"train.log_every={every} (or select_at_step = 0 to train every restart to the end)"
+        )
     for key, value in (("lr", cp.lr), ("lr", po.lr)):
         if value <= 0:
             raise NfwmError(f"extra.*.{key}={value} is out of range: must be > 0")

@@ -91,15 +91,33 @@ def completed(model: torch.nn.Module, scfg: RunConfig, stage_dir: Path, device) 
 
 
 def run_stage(
-    model, scfg: RunConfig, stage_dir: Path, make_data, device, eval_fn=None, progress=True, make_validation=None
+    model,
+    scfg: RunConfig,
+    stage_dir: Path,
+    make_data,
+    device,
+    eval_fn=None,
+    progress=True,
+    make_validation=None,
+    stop_at_step: int | None = None,
 ) -> dict:
     """fit one stage, unless its checkpoint says it is complete (then its data is never built);
-    make_validation builds the held-out set its goals are checked on."""
+    make_validation builds the held-out set its goals are checked on; stop_at_step stops it there
+    (`fit`), to be trained on by a later call without it."""
     done = completed(model, scfg, stage_dir, device)
     if done is not None:
         return done
     validation = None if make_validation is None else make_validation()
-    return fit(model, scfg, stage_dir, make_data(), eval_fn=eval_fn, progress=progress, validation=validation)
+    return fit(
+        model,
+        scfg,
+        stage_dir,
+        make_data(),
+        eval_fn=eval_fn,
+        progress=progress,
+        validation=validation,
+        stop_at_step=stop_at_step,
+    )
 
 
 def world_model_stage(cfg: RunConfig, world, run_dir: Path, device, wall: dict, progress: bool):
