@@ -21,6 +21,7 @@ from nfwm.experiments.catching import diagnostics, stages
 from nfwm.experiments.catching import predictor as predictor_stage
 from nfwm.io import NfwmError, read_jsonl
 from nfwm.models.catch_predictor import CatchPredictor
+from nfwm.models.policy import PolicyTrainer
 from nfwm.worlds import make_world
 
 # ---- end to end, and resume -------------------------------------------------------------------
@@ -227,7 +228,9 @@ def test_bench_restarts_deploys_every_restart_on_validation_episodes(tmp_path, c
     assert summary["val_best"] == max(r["val_catch_rate"] for r in rows)
 
 
-def test_early_restart_choice_trains_on_only_the_restart_its_logs_pick_to_a_full_runs_weights(tmp_path, cache):
+def test_early_restart_choice_trains_on_only_the_restart_its_logs_pick_to_a_full_runs_weights(
+    tmp_path, cache, monkeypatch
+):
     base = ["extra.policy.restarts=2", "extra.policy.selection_starts=4", "extra.policy.steps=4"]
     full = catching.run(tiny_config("physics", base), tmp_path / "full", progress=False)
     values = [catching.early_value(tmp_path / "full" / r["dir"], 2, 2) for r in full["policy"]["restarts"]]
@@ -251,6 +254,25 @@ def test_early_restart_choice_trains_on_only_the_restart_its_logs_pick_to_a_full
     # Run again: the stopped restart returns at once and the same restart is kept.
     again = catching.run(early_cfg, tmp_path / "early", progress=False)
     assert again["policy"]["chosen_restart"] == pick and again["catch_rate"] == early["catch_rate"]
+    # Killed in the kept restart's last step (the 6th policy step: 2 + 2 to choose, then 2 more),
+    # the run resumes to the same policy.
+    calls, real_loss = [], PolicyTrainer.stage_loss
+
+    def killed_at_sixth(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 6:
+            raise KeyboardInterrupt("killed")
+        return real_loss(self, *args, **kwargs)
+
+    monkeypatch.setattr(PolicyTrainer, "stage_loss", killed_at_sixth)
+    with pytest.raises(KeyboardInterrupt):
+        catching.run(early_cfg, tmp_path / "killed", progress=False)
+    monkeypatch.undo()
+    assert checkpoint.read(tmp_path / "killed" / dirs[pick] / "checkpoint.pt")["step"] == 3
+    resumed = catching.run(early_cfg, tmp_path / "killed", progress=False)
+    assert resumed["policy"]["chosen_restart"] == pick and resumed["catch_rate"] == early["catch_rate"]
+    got = checkpoint.read(tmp_path / "killed" / dirs[pick] / "checkpoint.pt")["model_state"]
+    assert all(torch.equal(want[k], got[k]) for k in want)
     # The bench's offline choice from the full run's logs is the one the early run made.
     *rows, summary = run_bench_lines(
         "catching_validation.py", "early-selection", "--run", str(tmp_path / "full"), "--at", "2", "--window", "2"
