@@ -160,7 +160,7 @@ def restarts(run_dir: str, n_episodes: int, val_seed: int, emit) -> None:
 def early_selection(run_dirs: list[str], at_steps: list[int], window: int, emit) -> None:
     """Which restart `policy.select_at_step = k` (`select_window` = window) would keep, for each k,
     on finished catching runs whose restarts all trained to the end: from the restarts' logs alone
-    (`catching.early_value`), beside the restart the held-out imagined P(catch) kept. Where the two
+    (`catching.early_choice`), beside the restart the held-out imagined P(catch) kept. Where the two
     agree, the run with the early choice keeps the same policy, to every digit. One line per run
     and k, then one per k."""
     agree = {k: [] for k in at_steps}
@@ -170,8 +170,7 @@ def early_selection(run_dirs: list[str], at_steps: list[int], window: int, emit)
         if not po or len(po["restarts"]) < 2 or any(r.get("stopped_at") for r in po["restarts"]):
             raise SystemExit(f"{run_dir}: not a finished catching run whose restarts all trained to the end")
         for k in at_steps:
-            values = [C.early_value(Path(run_dir) / r["dir"], k, window) for r in po["restarts"]]
-            early = max(range(len(values)), key=values.__getitem__)
+            values, early = C.early_choice([Path(run_dir) / r["dir"] for r in po["restarts"]], k, window)
             agree[k].append(early == po["chosen_restart"])
             emit(
                 {

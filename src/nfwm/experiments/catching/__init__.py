@@ -81,6 +81,7 @@ from .data import (
 from .diagnostics import action_diversity, ball_probe, blind_mse, imagined_vs_real, policy_diagnostics, rollout_arrays
 from .policy import (
     deploy_policy,
+    early_choice,
     early_value,
     imagined_catch_prob,
     policy_config,
@@ -131,6 +132,7 @@ __all__ = [
     "check_config",
     "completed",
     "deploy",
+    "early_choice",
     "early_value",
     "episode_starts",
     "evaluation_starts",

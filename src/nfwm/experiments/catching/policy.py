@@ -91,6 +91,13 @@ def early_value(stage_dir: Path, at_step: int, window: int) -> float:
     return total / window
 
 
+def early_choice(stage_dirs: list[Path], at_step: int, window: int) -> tuple[list[float], int]:
+    """Each restart's `early_value` and the index of the highest (the first of equal ones): the
+    restart `policy.select_at_step` keeps."""
+    values = [early_value(d, at_step, window) for d in stage_dirs]
+    return values, max(range(len(values)), key=values.__getitem__)
+
+
 def policy_stage(
     cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, scorer, starts, run_dir: Path, device, progress
 ):
@@ -132,6 +139,10 @@ def policy_stage(
     def stage_dir_of(r: int) -> Path:
         return run_dir / ("policy" if r == 0 else f"policy_restart{r}")
 
+    def held_out_value(trainer: PolicyTrainer) -> float:
+        trainer.eval()
+        return imagined_catch_prob(trainer, select, n_obs, device, precision)
+
     trainers, summaries = [], []
     for r in range(ps.restarts):
         tags = ("policy", "init") if r == 0 else ("policy", "init", f"restart{r}")
@@ -153,20 +164,16 @@ def policy_stage(
         ).to(device)
         initial = real_rate(trainer)  # the untrained policy (fit's curve starts after step 1)
         log = train(r, trainer, early or None)
-        summary = {"dir": stage_dir_of(r).name, "selection_value": None, "initial": initial, "train": log}
-        if early:
-            summary.update(early_value=early_value(stage_dir_of(r), early, ps.select_window), stopped_at=early)
-        else:
-            trainer.eval()
-            summary["selection_value"] = imagined_catch_prob(trainer, select, n_obs, device, precision)
+        value = None if early else held_out_value(trainer)
         trainers.append(trainer)
-        summaries.append(summary)
+        summaries.append({"dir": stage_dir_of(r).name, "selection_value": value, "initial": initial, "train": log})
     # max keeps the first of equal values.
     if early:
-        best = max(range(ps.restarts), key=lambda r: summaries[r]["early_value"])
+        values, best = early_choice([stage_dir_of(r) for r in range(ps.restarts)], early, ps.select_window)
+        for r, summary in enumerate(summaries):
+            summary.update(early_value=values[r], stopped_at=early)
         summaries[best].update(train=train(best, trainers[best], None), stopped_at=None)
-        trainers[best].eval()
-        summaries[best]["selection_value"] = imagined_catch_prob(trainers[best], select, n_obs, device, precision)
+        summaries[best]["selection_value"] = held_out_value(trainers[best])
     else:
         best = max(range(ps.restarts), key=lambda r: summaries[r]["selection_value"])
     trainer = trainers[best]
