@@ -18,6 +18,8 @@ measurement (and the settings).
     # which restart `policy.select_at_step` would keep on finished runs, from their logs alone,
     # beside the one they kept
     python bench/catching_validation.py early-selection --run RUN [RUN ...] --at 100 200 300
+    # what `policy.restart_until_value` would keep and save on finished runs, from their logs alone
+    python bench/catching_validation.py restart-until --run RUN [RUN ...] --value 0.85
 
 RUN is a catching run directory of `nfwm train --experiment catching --preset quick`
 (`restarts` reads its metrics.json and policy stages, the others its world_model/ stage only;
@@ -190,13 +192,61 @@ def early_selection(run_dirs: list[str], at_steps: list[int], window: int, emit)
         emit({"select_at_step": k, "select_window": window, "runs": len(agree[k]), "agree": sum(agree[k])})
 
 
+def restart_until(run_dirs: list[str], value: float, emit) -> None:
+    """What `policy.restart_until_value = value` would have done on finished catching runs whose
+    restarts all trained: the restarts it trains (up to and with the first whose held-out imagined
+    P(catch) reaches value), the one it keeps (the highest of those), that restart's real catch rate
+    on the evaluation episodes (its stage's last `eval` line: for the run's kept restart the run's
+    reported rate) and the training seconds of the restarts it skips (their stages' last wall_s).
+    One line per run. The real rates are read, never used: the rule sees the held-out values only."""
+    for run_dir in run_dirs:
+        run = load_run(run_dir)
+        po = (run.metrics or {}).get("policy")
+        if (
+            not po
+            or any(r.get("stopped_at") for r in po["restarts"])
+            or any(r["selection_value"] is None for r in po["restarts"])
+        ):
+            raise SystemExit(f"{run_dir}: not a finished catching run whose restarts all trained to the end")
+        values = [r["selection_value"] for r in po["restarts"]]
+        trained = next((i + 1 for i, v in enumerate(values) if v >= value), len(values))
+        kept = max(range(trained), key=values.__getitem__)
+        lines = [read_jsonl(f"{run_dir}/{r['dir']}/metrics.jsonl") for r in po["restarts"]]
+        rates = [[row["eval"] for row in rows if "eval" in row][-1]["real_catch_rate"] for rows in lines]
+        walls = [rows[-1]["wall_s"] for rows in lines]
+        emit(
+            {
+                "run": run_dir,
+                "model": run.config.model.name,
+                "seed": run.config.seed,
+                "restart_until_value": value,
+                "selection_values": [round(v, 4) for v in values],
+                "real_catch_rates": [round(r, 4) for r in rates],
+                "held_out_choice": po["chosen_restart"],
+                "run_catch_rate": round(run.metrics["catch_rate"], 4),
+                "restarts_trained": trained,
+                "kept": kept,
+                "kept_catch_rate": round(rates[kept], 4),
+                "policy_s": round(sum(walls), 1),
+                "skipped_s": round(sum(walls[trained:]), 1),
+            }
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=("catch-predictor", "physics", "policy", "restarts", "early-selection"))
+    ap.add_argument(
+        "what", choices=("catch-predictor", "physics", "policy", "restarts", "early-selection", "restart-until")
+    )
     ap.add_argument("--world-model", help="catch-predictor: a world model checkpoint")
-    ap.add_argument("--run", nargs="+", help="policy, restarts: a catching run directory; early-selection: one or more")
+    ap.add_argument(
+        "--run",
+        nargs="+",
+        help="policy, restarts: a catching run directory; early-selection, restart-until: one or more",
+    )
     ap.add_argument("--at", type=int, nargs="+", default=[100, 200, 300], help="early-selection: select_at_step values")
     ap.add_argument("--window", type=int, default=50, help="early-selection: select_window")
+    ap.add_argument("--value", type=float, default=0.85, help="restart-until: restart_until_value")
     ap.add_argument("--episodes", type=int, default=1024, help="exploratory episodes the catch predictor trains on")
     ap.add_argument("--cp-steps", type=int, default=2000, help="catch predictor steps (policy)")
     ap.add_argument("--target", choices=("caught", "soft_catch"), default="soft_catch")
@@ -218,7 +268,10 @@ def main() -> None:
         print(json.dumps({**settings, **row}), flush=True)
 
     cs = C.CatchPredictorSettings()
-    if args.what in ("restarts", "early-selection"):  # their own arguments only
+    if args.what in ("restarts", "early-selection", "restart-until"):  # their own arguments only
+        if args.what == "restart-until":
+            restart_until(args.run, args.value, lambda row: print(json.dumps(row), flush=True))
+            return
         if args.what == "early-selection":
             early_selection(args.run, args.at, args.window, lambda row: print(json.dumps(row), flush=True))
             return

@@ -282,6 +282,61 @@ def test_early_restart_choice_trains_on_only_the_restart_its_logs_pick_to_a_full
     assert summary == {"select_at_step": 2, "select_window": 2, "runs": 1, "agree": int(rows[0]["agree"])}
 
 
+def test_restart_until_value_trains_no_restart_after_one_that_reaches_it(tmp_path, cache):
+    # Scored by a catch predictor, whose held-out values are above 0 even this tiny.
+    base = ['extra.physics_scorer="catch_predictor"', "extra.policy.restarts=2", "extra.policy.selection_starts=4"]
+    base.append("extra.policy.steps=4")
+    full = catching.run(tiny_config("physics", base), tmp_path / "full", progress=False)
+    values = [r["selection_value"] for r in full["policy"]["restarts"]]
+    assert min(values) > 0
+    full_evals = [row["eval"] for row in read_jsonl(tmp_path / "full" / "policy" / "metrics.jsonl") if "eval" in row]
+    # At the first restart's own held-out value the rule stops after it: the second never trains.
+    cfg = tiny_config("physics", [*base, f"extra.policy.restart_until_value={values[0]!r}"])
+    until = catching.run(cfg, tmp_path / "until", progress=False)
+    po = until["policy"]
+    assert po["chosen_restart"] == 0 and [r["selection_value"] for r in po["restarts"]] == values[:1]
+    assert not (tmp_path / "until" / "policy_restart1").exists()
+    want = checkpoint.read(tmp_path / "full" / "policy" / "checkpoint.pt")["model_state"]
+    got = checkpoint.read(tmp_path / "until" / "policy" / "checkpoint.pt")["model_state"]
+    assert want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want)
+    assert until["catch_rate"] == full_evals[-1]["real_catch_rate"]
+    # Run again: the finished restart returns at once and the rule stops at it again.
+    again = catching.run(cfg, tmp_path / "until", progress=False)
+    assert len(again["policy"]["restarts"]) == 1 and again["catch_rate"] == until["catch_rate"]
+    # Above every restart's value the rule trains them all and keeps the held-out choice.
+    above = min(1.0, max(values) + 1e-6)
+    cfg = tiny_config("physics", [*base, f"extra.policy.restart_until_value={above!r}"])
+    everyone = catching.run(cfg, tmp_path / "above", progress=False)
+    assert [r["selection_value"] for r in everyone["policy"]["restarts"]] == values
+    assert everyone["policy"]["chosen_restart"] == full["policy"]["chosen_restart"]
+    assert everyone["catch_rate"] == full["catch_rate"]
+    # The bench reads the same outcome from the full run's logs alone.
+    (row,) = run_bench_lines(
+        "catching_validation.py", "restart-until", "--run", str(tmp_path / "full"), "--value", repr(values[0])
+    )
+    assert (row["restarts_trained"], row["kept"]) == (1, 0)
+    assert row["kept_catch_rate"] == round(until["catch_rate"], 4)
+    assert row["run_catch_rate"] == round(full["catch_rate"], 4) and row["skipped_s"] > 0
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["extra.policy.restart_until_value=1.5"], "restart_until_value=1.5 is out of range"),
+        (["extra.policy.restart_until_value=-0.1"], "restart_until_value=-0.1 is out of range"),
+        (
+            ["extra.policy.restart_until_value=0.5", "extra.policy.select_at_step=2", "extra.policy.select_window=2"],
+            "are alternatives",
+        ),
+    ],
+)
+def test_a_bad_restart_until_value_is_a_one_line_error(overrides, message):
+    cfg = tiny_config("physics", ["extra.policy.restarts=2", "extra.policy.steps=4", *overrides])
+    with pytest.raises(NfwmError, match=message) as err:
+        catching.settings(cfg)
+    assert "\n" not in str(err.value)
+
+
 @pytest.mark.parametrize(
     "overrides",
     [

@@ -106,12 +106,14 @@ def policy_stage(
     held-out training-distribution starts is highest, judged by the frozen simulator and scorer
     alone (never by a real outcome). With `policy.select_at_step` every restart trains that many
     steps and only the one with the highest recent training catch value (`early_value`) trains
-    on. Returns (its trainer, its directory, a summary per restart)."""
+    on. With `policy.restart_until_value` a restart trains only while every one before it ended
+    under that held-out value. Returns (its trainer, its directory, a summary per trained restart)."""
     n_obs, T, hold = cfg.data.n_observed, world.params.episode_steps, hold_command(world.params)
     precision = resolve_precision(po_cfg.train.precision, torch.device(device))  # the training steps'
     start_views = starts_of(world, starts, n_obs)
     select = episode_starts(world, ps.selection_starts, derive_seed(cfg.seed, "policy_select"), n_obs)
     early = ps.select_at_step if ps.restarts > 1 else 0
+    until = ps.restart_until_value if ps.restarts > 1 else 0.0
 
     def real_rate(m: PolicyTrainer) -> dict:
         # The real rate and, from the same starts, what the frozen simulator and scorer expect:
@@ -167,6 +169,8 @@ def policy_stage(
         value = None if early else held_out_value(trainer)
         trainers.append(trainer)
         summaries.append({"dir": stage_dir_of(r).name, "selection_value": value, "initial": initial, "train": log})
+        if until and value >= until:  # good enough by the run's own judge: no further restart
+            break
     # max keeps the first of equal values.
     if early:
         values, best = early_choice([stage_dir_of(r) for r in range(ps.restarts)], early, ps.select_window)
@@ -175,7 +179,7 @@ def policy_stage(
         summaries[best].update(train=train(best, trainers[best], None), stopped_at=None)
         summaries[best]["selection_value"] = held_out_value(trainers[best])
     else:
-        best = max(range(ps.restarts), key=lambda r: summaries[r]["selection_value"])
+        best = max(range(len(summaries)), key=lambda r: summaries[r]["selection_value"])
     trainer = trainers[best]
     trainer.restart = best
     return trainer, stage_dir_of(best), summaries

@@ -113,6 +113,10 @@ class PolicySettings:
     select_window: int = 50
     """Steps, ending at `select_at_step`, whose mean training catch value the early choice compares
     (a multiple of train.log_every: whole lines of the restarts' metrics.jsonl)."""
+    restart_until_value: float = 0.0
+    """With restarts > 1, train a further restart only while every restart so far ended with a
+    held-out imagined catch probability (on `selection_starts`) under this; the kept one is the
+    highest of those trained. 0: train every restart."""
     segment_steps: int = 0
     """Recompute each run of this many time steps in the backward pass (0 = store all)."""
     objective: Literal["mean_prob", "mean_log_prob", "final_prob", "final_log_prob"] = "mean_prob"
@@ -201,6 +205,15 @@ def settings(cfg: RunConfig) -> CatchingSettings:
             f"extra.policy.select_at_step={po.select_at_step} with select_window={po.select_window} is invalid: "
             f"need 0 < select_window <= select_at_step < policy.steps={po.steps}, both multiples of "
             f"train.log_every={every} (or select_at_step = 0 to train every restart to the end)"
+        )
+    if not 0.0 <= po.restart_until_value <= 1.0:
+        raise NfwmError(
+            f"extra.policy.restart_until_value={po.restart_until_value} is out of range: must be a "
+            f"probability in [0, 1] (0 trains every restart)"
+        )
+    if po.restart_until_value > 0 and po.select_at_step != 0:
+        raise NfwmError(
+            "extra.policy.restart_until_value and extra.policy.select_at_step are alternatives: set one of them to 0"
         )
     for key, value in (("lr", cp.lr), ("lr", po.lr)):
         if value <= 0:
