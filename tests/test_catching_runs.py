@@ -319,6 +319,23 @@ def test_restart_until_value_trains_no_restart_after_one_that_reaches_it(tmp_pat
     assert row["run_catch_rate"] == round(full["catch_rate"], 4) and row["skipped_s"] > 0
 
 
+def test_a_finished_run_given_more_restarts_trains_only_the_new_one_to_a_fresh_runs_result(tmp_path, cache):
+    base = ['extra.physics_scorer="catch_predictor"', "extra.policy.selection_starts=4", "extra.policy.steps=4"]
+    catching.run(tiny_config("physics", [*base, "extra.policy.restarts=2"]), tmp_path / "grown", progress=False)
+    lines = {d: (tmp_path / "grown" / d / "metrics.jsonl").read_text() for d in ("policy", "policy_restart1")}
+    cfg3 = tiny_config("physics", [*base, "extra.policy.restarts=3"])
+    grown = catching.run(cfg3, tmp_path / "grown", progress=False)
+    fresh = catching.run(cfg3, tmp_path / "fresh", progress=False)
+    # The two trained restarts returned at once (not a line more in their logs); the third trained.
+    assert {d: (tmp_path / "grown" / d / "metrics.jsonl").read_text() for d in lines} == lines
+    assert [r["dir"] for r in grown["policy"]["restarts"]] == ["policy", "policy_restart1", "policy_restart2"]
+    assert grown["policy"]["chosen_restart"] == fresh["policy"]["chosen_restart"]
+    assert [r["selection_value"] for r in grown["policy"]["restarts"]] == [
+        r["selection_value"] for r in fresh["policy"]["restarts"]
+    ]
+    assert grown["catch_rate"] == fresh["catch_rate"]
+
+
 @pytest.mark.parametrize(
     "overrides, message",
     [

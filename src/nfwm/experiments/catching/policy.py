@@ -30,11 +30,19 @@ def policy_kwargs(ps: PolicySettings) -> dict:
     return kwargs
 
 
+# Settings that choose among the restarts but never change how one restart trains: they stay out
+# of the stages' config, so that a finished run given more restarts (or another rule to choose)
+# keeps its trained restarts and trains only what the new settings add.
+SELECTION_SETTINGS = ("restarts", "selection_starts", "select_at_step", "select_window", "restart_until_value")
+
+
 def policy_config(
     cfg: RunConfig, ps: PolicySettings, scorer: str, episode_steps: int, upstream: RunConfig
 ) -> RunConfig:
     """Stage 3's config: the policy's own model, starts, steps, batch, lr and clip, built on `upstream`
-    (the catch predictor's stage, or the world model's where nothing else scores)."""
+    (the catch predictor's stage, or the world model's where nothing else scores). The settings
+    that only choose among restarts (`SELECTION_SETTINGS`) are not in it."""
+    training = {k: v for k, v in dataclasses.asdict(ps).items() if k not in SELECTION_SETTINGS}
     return stage_config(
         cfg,
         "policy",
@@ -46,7 +54,7 @@ def policy_config(
         n_train=ps.n_starts,
         seq_len=cfg.data.n_observed + 1,
         eval_every=ps.eval_every,
-        extra={"policy": dataclasses.asdict(ps), "scorer": scorer, "episode_steps": episode_steps},
+        extra={"policy": training, "scorer": scorer, "episode_steps": episode_steps},
         upstream=config_hash(upstream),
     )
 
