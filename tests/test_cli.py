@@ -88,6 +88,21 @@ def test_train_prediction_tiny(tmp_path):
         *train_args(runs, world="ballistic", progress=True), *TINY_PREDICTION, env=str(tmp_path / "cache")
     )
     assert code == 0 and (run / "metrics.json").stat().st_mtime_ns == mtime
+    assert "nfwm: note" not in err
+    # Asked with another config, the finished run is kept as it is, with a note naming the key;
+    # a setting that changes no result (the thread count) gets none.
+    code, out, err = nfwm(
+        *train_args(runs, world="ballistic", progress=True),
+        *TINY_PREDICTION,
+        "--set",
+        "train.lr=1e-4",
+        "--set",
+        "train.threads=1",
+        env=str(tmp_path / "cache"),
+    )
+    note = [line for line in err.splitlines() if line.startswith("nfwm: note:")]
+    assert code == 0 and (run / "metrics.json").stat().st_mtime_ns == mtime
+    assert len(note) == 1 and "differs in: train.lr)" in note[0] and "delete its metrics.json" in note[0]
 
 
 @pytest.mark.parametrize("model", ["vae_lstm", "vae_lstm_pixel", "conv_lstm"])

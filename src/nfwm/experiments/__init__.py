@@ -15,6 +15,7 @@ presence means every other file of the run is complete.
 from __future__ import annotations
 
 import importlib
+import sys
 from pathlib import Path
 
 from ..runs import METRICS_FILE, run_dir_for
@@ -83,10 +84,31 @@ def check_buildable(cfg) -> None:
             raise NfwmError(f"model.kwargs {cfg.model.kwargs} for {cfg.model.name}: {exc}") from exc
 
 
+def finished_config_changes(run_dir: str | Path, cfg) -> list[str]:
+    """The config keys in which a finished run's config.toml differs from `cfg` (those that change
+    results: not train.threads, the progress bar or the like); ["config.toml"] if it cannot be read."""
+    from ..config import diff_keys, load_config
+    from ..io import NfwmError
+
+    try:
+        return diff_keys(load_config(Path(run_dir) / "config.toml"), cfg)
+    except NfwmError:
+        return ["config.toml"]
+
+
 def run_experiment(cfg, runs_dir: str | Path, progress: bool = True) -> Path:
-    """Run (or resume, or skip if finished) the run that `cfg` describes; returns its directory."""
+    """Run (or resume, or skip if finished) the run that `cfg` describes; returns its directory.
+    A finished run is skipped even if its config differs from `cfg`, with a note on stderr naming
+    the keys: its results are of its own config."""
     check_buildable(cfg)
     run_dir = run_dir_for(runs_dir, cfg.experiment, cfg.world, cfg.model.name, cfg.seed)
     if not is_finished(run_dir):
         importlib.import_module(EXPERIMENTS[cfg.experiment]).run(cfg, run_dir, progress=progress)
+    elif changed := finished_config_changes(run_dir, cfg):
+        print(
+            f"nfwm: note: {run_dir} is finished, with another config (differs in: {', '.join(changed)}), and is "
+            f"kept as it is: to run it with this config, use another --runs directory, or delete its "
+            f"{DONE_FILE} (its stages whose config is unchanged then return at once)",
+            file=sys.stderr,
+        )
     return run_dir
