@@ -209,8 +209,7 @@ def restart_until(run_dirs: list[str], value: float, emit) -> None:
         ):
             raise SystemExit(f"{run_dir}: not a finished catching run whose restarts all trained to the end")
         values = [r["selection_value"] for r in po["restarts"]]
-        trained = next((i + 1 for i, v in enumerate(values) if v >= value), len(values))
-        kept = max(range(trained), key=values.__getitem__)
+        trained, kept = C.restart_choice(values, value)
         lines = [read_jsonl(f"{run_dir}/{r['dir']}/metrics.jsonl") for r in po["restarts"]]
         rates = [[row["eval"] for row in rows if "eval" in row][-1]["real_catch_rate"] for rows in lines]
         walls = [rows[-1]["wall_s"] for rows in lines]

@@ -282,6 +282,20 @@ def test_early_restart_choice_trains_on_only_the_restart_its_logs_pick_to_a_full
     assert summary == {"select_at_step": 2, "select_window": 2, "runs": 1, "agree": int(rows[0]["agree"])}
 
 
+@pytest.mark.parametrize(
+    "values, until, want",
+    [
+        ([0.6, 0.9, 0.95], 0.85, (2, 1)),  # stops at the first that reaches it, not the highest
+        ([0.9, 0.95], 0.9, (1, 0)),  # reaching means at least the value
+        ([0.7, 0.8, 0.75], 0.85, (3, 1)),  # none reaches it: all train, the highest is kept
+        ([0.7, 0.8, 0.8], 0.85, (3, 1)),  # equal values: the first
+        ([0.9, 0.7, 0.95], 0.0, (3, 2)),  # no rule: the held-out choice over all
+    ],
+)
+def test_restart_choice_trains_up_to_the_first_that_reaches_the_value_and_keeps_the_highest(values, until, want):
+    assert catching.restart_choice(values, until) == want
+
+
 def test_restart_until_value_trains_no_restart_after_one_that_reaches_it(tmp_path, cache):
     # Scored by a catch predictor, whose held-out values are above 0 even this tiny.
     base = ['extra.physics_scorer="catch_predictor"', "extra.policy.restarts=2", "extra.policy.selection_starts=4"]

@@ -88,6 +88,7 @@ from .policy import (
     policy_kwargs,
     policy_stage,
     policy_summary,
+    restart_choice,
 )
 from .predictor import auc, catch_accuracy, catch_predictor_config, catch_predictor_stage
 from .settings import (
@@ -143,6 +144,7 @@ __all__ = [
     "policy_kwargs",
     "predictor_episodes",
     "replay",
+    "restart_choice",
     "run",
     "run_stage",
     "settings",

@@ -106,6 +106,15 @@ def early_choice(stage_dirs: list[Path], at_step: int, window: int) -> tuple[lis
     return values, max(range(len(values)), key=values.__getitem__)
 
 
+def restart_choice(values: list[float], until: float) -> tuple[int, int]:
+    """For restarts whose held-out imagined P(catch) are `values`, in training order: how many
+    `policy.restart_until_value = until` trains (up to and with the first that reaches `until`; all
+    of them when none does or `until` is 0) and the index of the one it keeps, the highest of those
+    (the first of equal ones)."""
+    trained = next((i + 1 for i, v in enumerate(values) if until and v >= until), len(values))
+    return trained, max(range(trained), key=values.__getitem__)
+
+
 def policy_stage(
     cfg, po_cfg, ps: PolicySettings, world, simulator, predictor, scorer, starts, run_dir: Path, device, progress
 ):
@@ -179,7 +188,6 @@ def policy_stage(
         summaries.append({"dir": stage_dir_of(r).name, "selection_value": value, "initial": initial, "train": log})
         if until and value >= until:  # good enough by the run's own judge: no further restart
             break
-    # max keeps the first of equal values.
     if early:
         values, best = early_choice([stage_dir_of(r) for r in range(ps.restarts)], early, ps.select_window)
         for r, summary in enumerate(summaries):
@@ -187,7 +195,7 @@ def policy_stage(
         summaries[best].update(train=train(best, trainers[best], None), stopped_at=None)
         summaries[best]["selection_value"] = held_out_value(trainers[best])
     else:
-        best = max(range(len(summaries)), key=lambda r: summaries[r]["selection_value"])
+        best = restart_choice([s["selection_value"] for s in summaries], until)[1]
     trainer = trainers[best]
     trainer.restart = best
     return trainer, stage_dir_of(best), summaries
