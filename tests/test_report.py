@@ -465,3 +465,36 @@ def test_report_lists_the_standing_catching_diagnostics_per_seed(full):
     md = full[1]["report"].read_text()
     assert "### Catching: standing diagnostics" in md
     assert "| neural field | 1 |" in md.lower() or "| Neural field | 1 |" in md
+
+
+def test_catch_rate_correlations_are_scipys_spearman_over_the_seeds_with_both_values():
+    from nfwm.analysis.experiments import MIN_SEEDS_FOR_P, diagnostic_correlations
+
+    rate = {0: 0.7, 1: 0.2, 2: 0.66, 3: 0.8, 4: 0.59, 5: 0.91}
+    auc = {0: 0.895, 1: 0.761, 2: 0.913, 3: 0.932, 4: 0.876, 5: float("nan")}  # seed 5 has no predictor value
+    diagnostics = {
+        "neural_field": {"catch rate": rate, "predictor AUC": auc, "action std policy": {s: 0.3 for s in rate}},
+        "physics": {"catch rate": {0: 0.9, 1: 0.5}, "action std policy": {0: 0.3, 1: 0.2}},
+    }
+    corr = diagnostic_correlations(diagnostics)
+    ref = scipy.stats.spearmanr([rate[s] for s in range(5)], [auc[s] for s in range(5)])
+    assert MIN_SEEDS_FOR_P <= 5
+    assert corr["neural_field"]["predictor AUC"] == {
+        "rho": pytest.approx(ref.statistic),
+        "p": pytest.approx(ref.pvalue),
+        "n": 5,
+    }
+    assert math.isnan(corr["neural_field"]["action std policy"]["rho"])  # a constant column
+    assert "P(catch) ball removed" not in corr["neural_field"]  # a column the runs lack
+    two = corr["physics"]["action std policy"]  # too few seeds for rho and for p
+    assert two["n"] == 2 and math.isnan(two["rho"]) and math.isnan(two["p"])
+
+
+def test_report_gives_the_catch_rates_rank_correlation_with_the_diagnostics(full):
+    corr = full[2]["beyond_paper"]["catching"]["diagnostic_correlations"]
+    removed = corr["neural_field"]["P(catch) ball removed"]  # 0.01, 0.02, 0.03 against 0.80, 0.85, 0.90
+    assert removed["n"] == 3 and removed["rho"] == pytest.approx(1.0)
+    assert removed["p"] is None  # 3 seeds: no p from the t approximation (NaN, null in results.json)
+    md = full[1]["report"].read_text()
+    assert "### Catching: what the real catch rate tracks over seeds" in md
+    assert "1, p = n/a (3)" in md

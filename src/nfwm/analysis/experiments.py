@@ -67,6 +67,40 @@ def catching_diagnostics(metrics_by: dict) -> dict:
     return out
 
 
+# The diagnostics whose rank correlation with the real catch rate the report gives, per model: does a
+# seed catch more when its catch predictor fits better (predictor AUC), when the predictor needs the ball
+# (P(catch) ball removed), when the policy keeps the world model near its data (WM MSE ratio), when the
+# commands vary? The imagined columns are left out: "imagined - real" holds the real rate itself.
+CATCH_RATE_CORRELATES = ("predictor AUC", "P(catch) ball removed", "WM MSE policy / babbling", "action std policy")
+MIN_SEEDS_FOR_P = 5
+"""The fewest seeds for which the report gives a correlation's p."""
+
+
+def diagnostic_correlations(diagnostics: dict) -> dict:
+    """{model: {column: {"rho", "p", "n"}}}: the Spearman correlation over seeds of each model's real
+    catch rate with each of CATCH_RATE_CORRELATES, over the seeds where both are finite. rho is NaN
+    below 3 seeds or for a constant column; p is NaN below MIN_SEEDS_FOR_P, where the t approximation
+    of stats.spearman is far from the exact p (3 seeds in perfect order: t gives 0, exactly it is 1/3)."""
+    out = {}
+    for model, cols in diagnostics.items():
+        rate = cols.get("catch rate", {})
+        row = {}
+        for name in CATCH_RATE_CORRELATES:
+            col = cols.get(name, {})
+            seeds = [s for s in sorted(rate) if finite(rate[s]) and finite(col.get(s))]
+            if not seeds:
+                continue
+            r = stats.spearman([rate[s] for s in seeds], [col[s] for s in seeds])
+            if len(seeds) < 3:
+                r["rho"] = float("nan")
+            if len(seeds) < MIN_SEEDS_FOR_P:
+                r["p"] = float("nan")
+            row[name] = {**r, "n": len(seeds)}
+        if row:
+            out[model] = row
+    return out
+
+
 def finite(x) -> bool:
     """Whether x is a finite int or float (None, NaN, inf and non-numbers are not)."""
     return x is not None and isinstance(x, (int, float)) and math.isfinite(x)
@@ -270,6 +304,7 @@ def catching(metrics_by: dict, n_boot: int, values: dict, notes: list[str]) -> t
             }
     transfer(rates, n_boot, catch, beyond["models"])
     beyond["diagnostics"] = catching_diagnostics(metrics_by)
+    beyond["diagnostic_correlations"] = diagnostic_correlations(beyond["diagnostics"])
     catch["nf_vs_vae"] = stats.mann_whitney(rates["neural_field"], rates["vae_lstm"])
     catch["nf_vs_physics"] = stats.mann_whitney(rates["neural_field"], rates["physics"])
     for other in rates:

@@ -14,7 +14,7 @@ import numpy as np
 
 from .. import __version__
 from . import macros, stats
-from .experiments import BOOT_SEED, DIAGNOSTICS, PREDICTION_WORLDS, finite
+from .experiments import BOOT_SEED, CATCH_RATE_CORRELATES, DIAGNOSTICS, PREDICTION_WORLDS, finite
 from .macros import MACRO_SPECS, MOTOR_CHANNELS
 from .runs import LABELS
 
@@ -267,6 +267,21 @@ def catching(beyond: dict) -> list[str]:
         for seed in seeds:
             cells = [g(cols[name].get(seed), 3) if seed in cols[name] else "-" for name, _ in DIAGNOSTICS]
             L.append(f"| {label(model)} | {seed} | " + " | ".join(cells) + " |")
+    corr = c.get("diagnostic_correlations", {})
+    if corr:
+        L += [
+            "",
+            "### Catching: what the real catch rate tracks over seeds (Spearman rho, two-sided p, seeds)",
+            "",
+            "| model | " + " | ".join(CATCH_RATE_CORRELATES) + " |",
+            "|---|" + "---|" * len(CATCH_RATE_CORRELATES),
+        ]
+        for model, row in corr.items():
+            cells = [
+                f"{g(row[name]['rho'], 2)}, p = {g(row[name]['p'], 2)} ({row[name]['n']})" if name in row else "-"
+                for name in CATCH_RATE_CORRELATES
+            ]
+            L.append(f"| {label(model)} | " + " | ".join(cells) + " |")
     return L
 
 
