@@ -498,3 +498,10 @@ def test_report_gives_the_catch_rates_rank_correlation_with_the_diagnostics(full
     md = full[1]["report"].read_text()
     assert "### Catching: what the real catch rate tracks over seeds" in md
     assert "1, p = n/a (3)" in md
+
+
+def test_the_correlated_columns_are_columns_of_the_standing_diagnostics():
+    # diagnostic_correlations reads its columns by name: a renamed diagnostic must not drop out silently.
+    from nfwm.analysis.experiments import CATCH_RATE_CORRELATES, DIAGNOSTICS
+
+    assert {"catch rate", *CATCH_RATE_CORRELATES} <= {name for name, _ in DIAGNOSTICS}
