@@ -333,6 +333,54 @@ def test_restart_until_value_trains_no_restart_after_one_that_reaches_it(tmp_pat
     assert row["run_catch_rate"] == round(full["catch_rate"], 4) and row["skipped_s"] > 0
 
 
+def test_a_plateau_ends_a_restart_at_its_held_out_value_with_a_full_runs_weights_there(tmp_path, cache, monkeypatch):
+    base = ['extra.physics_scorer="catch_predictor"', "extra.policy.selection_starts=4", "extra.policy.steps=6"]
+    base += ["extra.policy.restarts=2"]
+    full = catching.run(tiny_config("physics", base), tmp_path / "full", progress=False)
+    # No rise of 1 ever: every restart ends at its second measurement, step 4 of 6.
+    cfg = tiny_config("physics", [*base, "extra.policy.plateau_every=2", "extra.policy.plateau_min_gain=1.0"])
+    stopped = catching.run(cfg, tmp_path / "stopped", progress=False)
+    for r in stopped["policy"]["restarts"]:
+        saved = checkpoint.read(tmp_path / "stopped" / r["dir"] / "checkpoint.pt")
+        assert (saved["step"], saved["complete"]) == (4, True)
+        plateau = saved["summary"]["stages"]["policy"]["plateau"]
+        assert [(c["step"], c["stop"]) for c in plateau] == [(2, False), (4, True)]
+        # The held-out value the restarts are compared on is the last measurement: the same weights.
+        assert r["selection_value"] == plateau[-1]["value"]
+        assert saved["summary"]["stages"]["policy"]["stopped_at"] == 4
+        full_evals = [row for row in read_jsonl(tmp_path / "full" / r["dir"] / "metrics.jsonl") if "eval" in row]
+        stopped_evals = [row for row in read_jsonl(tmp_path / "stopped" / r["dir"] / "metrics.jsonl") if "eval" in row]
+        assert [row["eval"] for row in stopped_evals] == [row["eval"] for row in full_evals if row["step"] <= 4]
+    chosen = stopped["policy"]["restarts"][stopped["policy"]["chosen_restart"]]["dir"]
+    full_at_4 = [row["eval"] for row in read_jsonl(tmp_path / "full" / chosen / "metrics.jsonl") if row["step"] == 4]
+    assert stopped["catch_rate"] == full_at_4[0]["real_catch_rate"]
+    # Killed in the second restart's first steps, the run resumes to the same result.
+    calls, real_loss = [], PolicyTrainer.stage_loss
+
+    def killed_at_sixth(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 6:
+            raise KeyboardInterrupt("killed")
+        return real_loss(self, *args, **kwargs)
+
+    monkeypatch.setattr(PolicyTrainer, "stage_loss", killed_at_sixth)
+    with pytest.raises(KeyboardInterrupt):
+        catching.run(cfg, tmp_path / "killed", progress=False)
+    monkeypatch.undo()
+    resumed = catching.run(cfg, tmp_path / "killed", progress=False)
+    assert resumed["catch_rate"] == stopped["catch_rate"]
+    assert [r["selection_value"] for r in resumed["policy"]["restarts"]] == [
+        r["selection_value"] for r in stopped["policy"]["restarts"]
+    ]
+    # A rule that never stops trains the full run's policies.
+    cfg = tiny_config("physics", [*base, "extra.policy.plateau_every=2", "extra.policy.plateau_min_gain=-1.0"])
+    never = catching.run(cfg, tmp_path / "never", progress=False)
+    assert never["catch_rate"] == full["catch_rate"]
+    assert [r["selection_value"] for r in never["policy"]["restarts"]] == [
+        r["selection_value"] for r in full["policy"]["restarts"]
+    ]
+
+
 def test_a_finished_run_given_more_restarts_trains_only_the_new_one_to_a_fresh_runs_result(tmp_path, cache):
     base = ['extra.physics_scorer="catch_predictor"', "extra.policy.selection_starts=4", "extra.policy.steps=4"]
     catching.run(tiny_config("physics", [*base, "extra.policy.restarts=2"]), tmp_path / "grown", progress=False)
@@ -359,6 +407,12 @@ def test_a_finished_run_given_more_restarts_trains_only_the_new_one_to_a_fresh_r
             ["extra.policy.restart_until_value=0.5", "extra.policy.select_at_step=2", "extra.policy.select_window=2"],
             "are alternatives",
         ),
+        (
+            ["extra.policy.plateau_every=2", "extra.policy.select_at_step=2", "extra.policy.select_window=2"],
+            "plateau_every and extra.policy.select_at_step are alternatives",
+        ),
+        (["extra.policy.plateau_every=-2"], "plateau_every=-2 is out of range"),
+        (["extra.policy.plateau_every=2", "extra.policy.plateau_min_gain=2.0"], "plateau_min_gain=2.0 is out of range"),
     ],
 )
 def test_a_bad_restart_until_value_is_a_one_line_error(overrides, message):

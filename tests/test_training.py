@@ -351,6 +351,74 @@ def test_stop_at_step_checkpoints_there_and_a_later_fit_goes_on_exactly(tmp_path
         fit(make_model(), tiny_cfg(), tmp_path / "other", make_data(), progress=False, stop_at_step=0)
 
 
+def lateral_size(model) -> float:
+    """A plateau measure that is a function of the weights alone (so a resumed run measures the same)."""
+    return -float(model.lateral.weight.detach().pow(2).sum())
+
+
+def test_a_plateau_stops_the_stage_at_the_weights_a_full_run_has_there(tmp_path, ref_default):
+    ref_weights, ref_lines = ref_default
+    # No rise of 1e9 ever: the first measurement (step 10) cannot stop, the second (step 20) does.
+    cfg = tiny_cfg(plateau_every=10, plateau_min_gain=1e9)
+    model = make_model()
+    out = fit(model, cfg, tmp_path / "stopped", make_data(), progress=False, plateau_fn=lateral_size)
+    stage = out["stages"]["field"]
+    assert out["complete"] and model.calls == 20 and stage["steps"] == 20 and stage["stopped_at"] == 20
+    assert [(c["step"], c["stop"]) for c in stage["plateau"]] == [(10, False), (20, True)]
+    assert stage["plateau"][0]["gain"] is None
+    assert stage["plateau"][1]["gain"] == stage["plateau"][1]["value"] - stage["plateau"][0]["value"]
+    assert checkpoint.read(tmp_path / "stopped" / "checkpoint.pt")["complete"]
+    # The lr schedule is that of all 40 steps: the weights a full run has at step 20, bit for bit.
+    prefix = make_model()
+    fit(prefix, tiny_cfg(), tmp_path / "prefix", make_data(), progress=False, stop_at_step=20)
+    assert_same_weights(model.state_dict(), prefix.state_dict())
+    assert metric_lines(tmp_path / "stopped") == [line for line in ref_lines if line[1] <= 20]
+    assert stage["plateau"][1]["value"] == lateral_size(model)
+    lines = read_jsonl(tmp_path / "stopped" / "metrics.jsonl")
+    assert [r["plateau"]["step"] for r in lines if "plateau" in r] == [10, 20]
+    # Finished: a later fit returns at once with those weights.
+    again = make_model()
+    assert fit(again, cfg, tmp_path / "stopped", make_data(), progress=False, plateau_fn=lateral_size)["complete"]
+    assert again.calls == 0 and torch.equal(again.lateral.weight, model.lateral.weight)
+    # Measuring never touches the training: a rule that never stops trains the full run's weights.
+    never = make_model()
+    cfg = tiny_cfg(plateau_every=10, plateau_min_gain=-1e9)
+    out = fit(never, cfg, tmp_path / "never", make_data(), progress=False, plateau_fn=lateral_size)
+    assert out["stages"]["field"]["stopped_at"] is None and len(out["stages"]["field"]["plateau"]) == 3
+    assert_same_weights(never.state_dict(), ref_weights)
+    assert metric_lines(tmp_path / "never") == ref_lines
+
+
+def test_a_run_killed_between_plateau_measurements_resumes_to_the_same_stop(tmp_path):
+    cfg = tiny_cfg(plateau_every=10, plateau_min_gain=1e9, checkpoint_every=5)
+    whole = make_model()
+    out = fit(whole, cfg, tmp_path / "whole", make_data(), progress=False, plateau_fn=lateral_size)
+    killed = make_model()
+    fit(killed, cfg, tmp_path / "killed", make_data(), progress=False, plateau_fn=lateral_size, stop_at_step=15)
+    resumed = make_model()
+    again = fit(resumed, cfg, tmp_path / "killed", make_data(), progress=False, plateau_fn=lateral_size)
+    assert resumed.calls == 5 and again["stages"]["field"]["plateau"] == out["stages"]["field"]["plateau"]
+    assert_same_weights(resumed.state_dict(), whole.state_dict())
+    assert metric_lines(tmp_path / "killed") == metric_lines(tmp_path / "whole")
+
+
+def test_a_plateau_stop_without_a_measure_or_with_a_nan_one_is_a_one_line_error(tmp_path):
+    cfg = tiny_cfg(plateau_every=10)
+    with pytest.raises(NfwmError, match="train.plateau_every=10 needs a validation measure") as err:
+        fit(make_model(), cfg, tmp_path / "none", make_data(), progress=False)
+    assert "\n" not in str(err.value) and not (tmp_path / "none").exists()
+    with pytest.raises(NfwmError, match="plateau measure .* returned nan"):
+        fit(make_model(), cfg, tmp_path / "nan", make_data(), progress=False, plateau_fn=lambda m: float("nan"))
+    with pytest.raises(NfwmError, match="train.plateau_every=-1 is out of range"):
+        tiny_cfg(plateau_every=-1)
+
+
+def test_the_plateau_settings_are_hashed_only_where_the_stop_is_on():
+    assert config_hash(tiny_cfg(plateau_min_gain=0.5)) == config_hash(tiny_cfg())
+    assert config_hash(tiny_cfg(plateau_every=10)) != config_hash(tiny_cfg())
+    assert config_hash(tiny_cfg(plateau_every=10, plateau_min_gain=0.5)) != config_hash(tiny_cfg(plateau_every=10))
+
+
 def test_resume_truncates_metrics_logged_after_the_checkpoint(tmp_path, ref_default):
     _, ref_lines = ref_default
     model = make_model()

@@ -107,6 +107,14 @@ class TrainConfig:
     goal_max_extensions: int = 3
     """At most this many extensions of a stage; one still short of its goal after them is recorded
     as such (its "goal" entries in metrics.json) with a warning."""
+    plateau_every: int = 0
+    """Every this many steps, measure the stage on held-out validation data (the `plateau_fn` its
+    caller gives `fit`, higher better) and end the stage where the measure rose by less than
+    `plateau_min_gain` since the previous measurement; the first can stop it at 2 x plateau_every.
+    The lr schedule stays that of train.steps, so a stage stopped at step k has the weights a full
+    one has at step k. 0 = never: every stage runs its steps."""
+    plateau_min_gain: float = 0.0
+    """The least rise of the plateau measure between two measurements that keeps a stage training."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where to train: "auto" takes CUDA when available."""
     threads: int = 0
@@ -326,6 +334,9 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check_min("train.eval_every", t.eval_every, 0)
     _check_min("train.goal_extend_steps", t.goal_extend_steps, 0)
     _check_min("train.goal_max_extensions", t.goal_max_extensions, 0)
+    _check_min("train.plateau_every", t.plateau_every, 0)
+    if not math.isfinite(t.plateau_min_gain):
+        raise NfwmError(f"train.plateau_min_gain={t.plateau_min_gain} is out of range: must be a finite number")
     _check_min("train.threads", t.threads, 0)
     return cfg
 
@@ -501,6 +512,9 @@ def config_hash(cfg: RunConfig) -> str:
     if d["train"].get("goal_extend_steps") == 0:  # no goal extension, as before the keys existed
         d["train"].pop("goal_extend_steps")
         d["train"].pop("goal_max_extensions", None)
+    if d["train"].get("plateau_every") == 0:  # no plateau stop, as before the keys existed
+        d["train"].pop("plateau_every")
+        d["train"].pop("plateau_min_gain", None)
     text = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=True)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 

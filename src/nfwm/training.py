@@ -265,6 +265,31 @@ def _evaluate(eval_fn: EvalFn, model: torch.nn.Module, device: torch.device) -> 
     }
 
 
+def _measure(plateau_fn, model: torch.nn.Module, device: torch.device) -> float:
+    """The plateau measure of the model (`train.plateau_every`), as `_evaluate` runs an evaluation:
+    without touching the training RNG streams or the model's train mode."""
+    devices = [device.index or 0] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices), torch.no_grad():
+        state = (np.random.get_state(), random.getstate())
+        try:
+            value = float(plateau_fn(model))
+        finally:
+            np.random.set_state(state[0])
+            random.setstate(state[1])
+            model.train()
+    if not math.isfinite(value):
+        raise NfwmError(f"the plateau measure (train.plateau_every) returned {value}: it must be a finite number")
+    return value
+
+
+def _plateau_check(plateau_fn, model, device, step: int, checks: list, t: TrainConfig) -> dict:
+    """The measurement at `step` and whether it ends the stage: a rise under train.plateau_min_gain
+    since the previous one (the stage's first measurement never does)."""
+    value = _measure(plateau_fn, model, device)
+    gain = None if not checks else value - checks[-1]["value"]
+    return {"step": step, "value": value, "gain": gain, "stop": gain is not None and gain < t.plateau_min_gain}
+
+
 def _take_locks(stack: contextlib.ExitStack, run_dirs) -> None:
     """Hold each directory's training lock for the stack's life; refuse one another process holds."""
     for d in run_dirs:
@@ -283,6 +308,7 @@ def fit(
     validation=None,
     stage_cache: str | Path | None = None,
     stop_at_step: int | None = None,
+    plateau_fn: Callable[[torch.nn.Module], float] | None = None,
 ) -> dict:
     """Train every stage of `model` (resuming from run_dir/checkpoint.pt); returns the final logs.
 
@@ -296,10 +322,14 @@ def fit(
     stop_at_step: stop once the fit's global step reaches this, with a checkpoint there, as a run
     killed at that step stops: the summary is not complete, and a later fit without it goes on to
     the same weights as one that never stopped. A checkpoint at or past it returns at once.
+    plateau_fn: the stage's measure on held-out validation data (model -> a number, higher
+    better) that `train.plateau_every` stops a stage on; required when that is set.
 
     Returns {"stages": {stage: {"final_loss", "steps", "target_steps", "wall_s", "eval", "goal"}},
     "wall_s", "resumed", "complete": True, "eval": the last evaluation or None}; "goal" lists every
-    check of the stage's goal ({"step", "measure", "value", "target", "met"}), empty without one.
+    check of the stage's goal ({"step", "measure", "value", "target", "met"}), empty without one;
+    with train.plateau_every, "plateau" lists every measurement ({"step", "value", "gain", "stop"})
+    and "stopped_at" is the step a plateau ended the stage at (None: it ran its steps).
     """
     cfg = from_dict(to_dict(cfg), source="the config passed to fit")  # types and ranges, for hand-built configs
     if stop_at_step is not None and (
@@ -307,6 +337,11 @@ def fit(
     ):
         raise NfwmError(f"fit: stop_at_step must be an integer >= 1 or None, got {stop_at_step!r}")
     t = cfg.train
+    if t.plateau_every > 0 and plateau_fn is None:
+        raise NfwmError(
+            f"train.plateau_every={t.plateau_every} needs a validation measure to stop on, and this run's "
+            "stages have none (a catching run's policy stage has one: extra.policy.plateau_every); set it to 0"
+        )
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     if t.threads > 0:
@@ -380,6 +415,7 @@ def fit(
                 writer,
                 share,
                 stop_at_step,
+                plateau_fn,
             )
             if guard.pending is not None:  # arrived after the last step: the checkpoint is complete
                 raise TrainingInterrupted(guard.pending, ckpt_path, stages[-1], summary["stages"][stages[-1]]["steps"])
@@ -548,7 +584,22 @@ def _goal_check(model, stage: str, step: int, validation, t: TrainConfig, target
 
 
 def _train(
-    model, cfg, stages, frames, motors, device, state, guard, eval_fn, validation, progress, log, writer, share, stop_at
+    model,
+    cfg,
+    stages,
+    frames,
+    motors,
+    device,
+    state,
+    guard,
+    eval_fn,
+    validation,
+    progress,
+    log,
+    writer,
+    share,
+    stop_at,
+    plateau_fn=None,
 ) -> dict:
     t, n_obs, ckpt_path = cfg.train, cfg.data.n_observed, writer.path
     summary = dict(state["summary"]) if state else {"stages": {}, "wall_s": 0.0, "complete": False, "eval": None}
@@ -566,6 +617,8 @@ def _train(
         # A stage the summary has not seen yet runs train.steps with no goal checked so far.
         target = stage_target(summary, stage, t)
         goals = list(summary["stages"].get(stage, {}).get("goal", []))
+        checks = list(summary["stages"].get(stage, {}).get("plateau", []))  # (a resumed stage keeps its own)
+        stopped_at = summary["stages"].get(stage, {}).get("stopped_at")
         offset = global_step(summary, stages, si, 0)
         ids = {id(p) for p in params}
         # Freeze what this stage does not train: no gradients are computed for it at all.
@@ -588,17 +641,25 @@ def _train(
                     raise _diverged(loss_v, norm_v, stage, step + 1, t, ckpt_path, saved_at)
                 step += 1
                 accum.add({"loss": loss_v, "grad_norm": norm_v, **_as_float_logs(logs, f"stage {stage!r}")})
+                check = None
+                if t.plateau_every > 0 and step % t.plateau_every == 0 and step < target:
+                    check = _plateau_check(plateau_fn, model, device, step, checks, t)
+                    checks.append(check)
+                    if check["stop"]:  # the stage ends here, its schedule that of its full steps
+                        target = stopped_at = step
 
-                end_of_block = step == target  # of train.steps, or of a goal extension
+                end_of_block = step == target  # of train.steps, of a goal extension, or a plateau
                 eval_now = eval_fn is not None and ((t.eval_every > 0 and step % t.eval_every == 0) or end_of_block)
-                if step % t.log_every == 0 or end_of_block or eval_now:
+                if step % t.log_every == 0 or end_of_block or eval_now or check is not None:
                     toc = time.perf_counter()
                     wall, stage_wall, tic = wall + toc - tic, stage_wall + toc - tic, toc
                     record = _metrics_line(stage, si, step, offset + step, accum.means(), lr, horizon, wall)
                     accum = _Accum()
                     if eval_now:
                         last_eval = record["eval"] = _evaluate(eval_fn, model, device)
-                    if end_of_block:
+                    if check is not None:
+                        record["plateau"] = check
+                    if end_of_block and stopped_at is None:
                         goal, target = _goal_check(model, stage, step, validation, t, target)
                         if goal is not None:
                             goals.append(goal)
@@ -614,6 +675,8 @@ def _train(
                         "eval": last_eval,
                         "goal": goals,
                     }
+                    if t.plateau_every > 0:
+                        summary["stages"][stage].update(plateau=checks, stopped_at=stopped_at)
                 bar.update(1)
                 stop_now = stop_at is not None and offset + step >= stop_at
 

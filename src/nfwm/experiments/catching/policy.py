@@ -34,6 +34,9 @@ def policy_kwargs(ps: PolicySettings) -> dict:
 # of the stages' config, so that a finished run given more restarts (or another rule to choose)
 # keeps its trained restarts and trains only what the new settings add.
 SELECTION_SETTINGS = ("restarts", "selection_starts", "select_at_step", "select_window", "restart_until_value")
+# The plateau stop is in the stage's train config instead (hashed only where it is on), so a run
+# without it keeps its trained stages.
+PLATEAU_SETTINGS = ("plateau_every", "plateau_min_gain")
 
 
 def policy_config(
@@ -42,7 +45,7 @@ def policy_config(
     """Stage 3's config: the policy's own model, starts, steps, batch, lr and clip, built on `upstream`
     (the catch predictor's stage, or the world model's where nothing else scores). The settings
     that only choose among restarts (`SELECTION_SETTINGS`) are not in it."""
-    training = {k: v for k, v in dataclasses.asdict(ps).items() if k not in SELECTION_SETTINGS}
+    training = {k: v for k, v in dataclasses.asdict(ps).items() if k not in SELECTION_SETTINGS + PLATEAU_SETTINGS}
     return stage_config(
         cfg,
         "policy",
@@ -56,6 +59,8 @@ def policy_config(
         eval_every=ps.eval_every,
         extra={"policy": training, "scorer": scorer, "episode_steps": episode_steps},
         upstream=config_hash(upstream),
+        plateau_every=ps.plateau_every,
+        plateau_min_gain=ps.plateau_min_gain if ps.plateau_every else 0.0,
     )
 
 
@@ -124,7 +129,8 @@ def policy_stage(
     alone (never by a real outcome). With `policy.select_at_step` every restart trains that many
     steps and only the one with the highest recent training catch value (`early_value`) trains
     on. With `policy.restart_until_value` a restart trains only while every one before it ended
-    under that held-out value. Returns (its trainer, its directory, a summary per trained restart)."""
+    under that held-out value. With `policy.plateau_every` a restart ends early where that held-out
+    value stopped rising (`fit`'s plateau stop). Returns (its trainer, its directory, a summary per trained restart)."""
     n_obs, T, hold = cfg.data.n_observed, world.params.episode_steps, hold_command(world.params)
     precision = resolve_precision(po_cfg.train.precision, torch.device(device))  # the training steps'
     start_views = starts_of(world, starts, n_obs)
@@ -153,6 +159,7 @@ def policy_stage(
             real_rate,
             progress,
             stop_at_step=stop_at_step,
+            plateau_fn=held_out_value if ps.plateau_every else None,
         )
 
     def stage_dir_of(r: int) -> Path:

@@ -117,6 +117,14 @@ class PolicySettings:
     """With restarts > 1, train a further restart only while every restart so far ended with a
     held-out imagined catch probability (on `selection_starts`) under this; the kept one is the
     highest of those trained. 0: train every restart."""
+    plateau_every: int = 0
+    """Every this many steps, a restart's imagined catch probability on the `selection_starts`
+    held-out starts (what the restarts are compared on) is measured, and the restart ends where it
+    rose by less than `plateau_min_gain` since the previous measurement (`train.plateau_every`; its
+    lr schedule stays that of `steps`, so it keeps the weights a full restart has at that step).
+    0: every restart trains all its steps."""
+    plateau_min_gain: float = 0.01
+    """The least rise of that held-out value between two measurements that keeps a restart training."""
     segment_steps: int = 0
     """Recompute each run of this many time steps in the backward pass (0 = store all)."""
     objective: Literal["mean_prob", "mean_log_prob", "final_prob", "final_log_prob"] = "mean_prob"
@@ -191,6 +199,7 @@ def settings(cfg: RunConfig) -> CatchingSettings:
         ("extra.policy.selection_starts", po.selection_starts, 1),
         ("extra.policy.select_at_step", po.select_at_step, 0),
         ("extra.policy.select_window", po.select_window, 1),
+        ("extra.policy.plateau_every", po.plateau_every, 0),
     ]
     for key, value, minimum in checks:
         if value < minimum:
@@ -214,6 +223,15 @@ def settings(cfg: RunConfig) -> CatchingSettings:
     if po.restart_until_value > 0 and po.select_at_step != 0:
         raise NfwmError(
             "extra.policy.restart_until_value and extra.policy.select_at_step are alternatives: set one of them to 0"
+        )
+    if po.plateau_every > 0 and po.select_at_step != 0:
+        raise NfwmError(
+            "extra.policy.plateau_every and extra.policy.select_at_step are alternatives: set one of them to 0"
+        )
+    if not -1.0 <= po.plateau_min_gain <= 1.0:
+        raise NfwmError(
+            f"extra.policy.plateau_min_gain={po.plateau_min_gain} is out of range: must be a change of a "
+            "probability, in [-1, 1]"
         )
     for key, value in (("lr", cp.lr), ("lr", po.lr)):
         if value <= 0:

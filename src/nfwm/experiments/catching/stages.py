@@ -34,11 +34,14 @@ def stage_config(
     eval_every: int,
     extra: dict,
     upstream: str,
+    plateau_every: int = 0,
+    plateau_min_gain: float = 0.0,
 ) -> RunConfig:
     """The RunConfig `fit` trains one stage with: the run's schedule and cadence, the stage's own
     model, data sizes, steps, batch, lr and gradient clip (a world model's tight clip is its own
-    recipe, never inherited), no horizon curriculum, and the hash of the stage it builds on (so a
-    checkpoint trained on another upstream model is refused)."""
+    recipe, never inherited), no horizon curriculum, its own plateau stop (none unless given), and
+    the hash of the stage it builds on (so a checkpoint trained on another upstream model is
+    refused)."""
     t = cfg.train
     train = dataclasses.replace(
         t,
@@ -51,6 +54,8 @@ def stage_config(
         horizon_start=1,
         eval_every=eval_every,
         checkpoint_every=min(t.checkpoint_every, steps),
+        plateau_every=plateau_every,
+        plateau_min_gain=plateau_min_gain,
     )
     data = dataclasses.replace(cfg.data, n_train=n_train, seq_len=seq_len)
     out = dataclasses.replace(
@@ -100,10 +105,12 @@ def run_stage(
     progress=True,
     make_validation=None,
     stop_at_step: int | None = None,
+    plateau_fn=None,
 ) -> dict:
     """fit one stage, unless its checkpoint says it is complete (then its data is never built);
     make_validation builds the held-out set its goals are checked on; stop_at_step stops it there
-    (`fit`), to be trained on by a later call without it."""
+    (`fit`), to be trained on by a later call without it; plateau_fn is the held-out measure its
+    `train.plateau_every` stops it on."""
     done = completed(model, scfg, stage_dir, device)
     if done is not None:
         return done
@@ -117,6 +124,7 @@ def run_stage(
         progress=progress,
         validation=validation,
         stop_at_step=stop_at_step,
+        plateau_fn=plateau_fn,
     )
 
 
