@@ -20,6 +20,12 @@ measurement (and the settings).
     python bench/catching_validation.py early-selection --run RUN [RUN ...] --at 100 200 300
     # what `policy.restart_until_value` would keep and save on finished runs, from their logs alone
     python bench/catching_validation.py restart-until --run RUN [RUN ...] --value 0.85
+    # runs trained with `policy.plateau_every`: where each restart stopped, the steps it saved and,
+    # given the same seeds trained to the end (--full, in the same order), that nothing else changed
+    python bench/catching_validation.py plateau --run RUN [RUN ...] --full FULL [FULL ...]
+    # where that rule would stop finished full runs if their held-out value moved as the imagined
+    # P(catch) their evaluations log on the evaluation starts (a proxy: those are other starts)
+    python bench/catching_validation.py plateau-proxy --run FULL [FULL ...] --every 100 --min-gain 0.01
 
 RUN is a catching run directory of `nfwm train --experiment catching --preset quick`
 (`restarts` reads its metrics.json and policy stages, the others its world_model/ stage only;
@@ -232,10 +238,115 @@ def restart_until(run_dirs: list[str], value: float, emit) -> None:
         )
 
 
+def _policy_of(run_dir: str) -> tuple:
+    run = load_run(run_dir)
+    po = (run.metrics or {}).get("policy")
+    if not po:
+        raise SystemExit(f"{run_dir}: not a finished catching run (no policy in its metrics.json)")
+    return run, po, [read_jsonl(f"{run_dir}/{r['dir']}/metrics.jsonl") for r in po["restarts"]]
+
+
+def plateau(run_dirs: list[str], full_dirs: list[str] | None, emit) -> None:
+    """Runs trained with `policy.plateau_every`: per restart its measurements of the held-out
+    imagined P(catch), the step it ended at and the steps it trained; the restart kept and the
+    catch rate. With `full_dirs` (the same seeds, every restart trained to the end, in the same
+    order): whether every evaluation line up to each stop is the full restart's (the same weights
+    there), the full run's rate and its steps. One line per run, then the totals."""
+    if full_dirs is not None and len(full_dirs) != len(run_dirs):
+        raise SystemExit("plateau: give one --full run per --run, in the same order")
+    totals = {"runs": 0, "steps": 0, "full_steps": 0, "policy_s": 0.0, "full_policy_s": 0.0, "same_evals": True}
+    for i, run_dir in enumerate(run_dirs):
+        run, po, lines = _policy_of(run_dir)
+        checks = [[row["plateau"] for row in rows if "plateau" in row] for rows in lines]
+        if not any(checks):
+            raise SystemExit(f"{run_dir}: its policy restarts logged no plateau measurement (policy.plateau_every = 0)")
+        steps = [rows[-1]["step"] for rows in lines]
+        row = {
+            "run": run_dir,
+            "model": run.config.model.name,
+            "seed": run.config.seed,
+            "plateau_values": [[round(c["value"], 4) for c in cs] for cs in checks],
+            "stopped_at": [next((c["step"] for c in cs if c["stop"]), None) for cs in checks],
+            "steps": steps,
+            "selection_values": [round(r["selection_value"], 4) for r in po["restarts"]],
+            "kept": po["chosen_restart"],
+            "catch_rate": round(run.metrics["catch_rate"], 4),
+            "policy_s": round(sum(rows[-1]["wall_s"] for rows in lines), 1),
+        }
+        totals["runs"] += 1
+        totals["steps"] += sum(steps)
+        totals["policy_s"] += row["policy_s"]
+        if full_dirs is not None:
+            full_run, full_po, full_lines = _policy_of(full_dirs[i])
+            if full_run.config.seed != run.config.seed or full_run.config.model.name != run.config.model.name:
+                raise SystemExit(f"plateau: {full_dirs[i]} is not the same model and seed as {run_dir}")
+            same = all(
+                [r["eval"] for r in rows if "eval" in r] == [r["eval"] for r in full if "eval" in r and r["step"] <= n]
+                for rows, full, n in zip(lines, full_lines, steps)
+            )
+            full_steps = sum(rows[-1]["step"] for rows in full_lines)
+            row.update(
+                same_evals_as_full=same,
+                full_catch_rate=round(full_run.metrics["catch_rate"], 4),
+                full_kept=full_po["chosen_restart"],
+                full_steps=full_steps,
+                full_policy_s=round(sum(rows[-1]["wall_s"] for rows in full_lines), 1),
+            )
+            totals["full_steps"] += full_steps
+            totals["full_policy_s"] += row["full_policy_s"]
+            totals["same_evals"] = totals["same_evals"] and same
+        emit(row)
+    if full_dirs is not None:
+        totals["steps_ratio"] = round(totals["steps"] / totals["full_steps"], 4)
+        totals["policy_s_ratio"] = round(totals["policy_s"] / totals["full_policy_s"], 4)
+    else:
+        for k in ("full_steps", "full_policy_s", "same_evals"):
+            totals.pop(k)
+    emit({k: round(v, 1) if k.endswith("_s") else v for k, v in totals.items()})
+
+
+def plateau_proxy(run_dirs: list[str], every: int, min_gain: float, emit) -> None:
+    """Where `policy.plateau_every = every`, `plateau_min_gain = min_gain` would end the restarts of
+    finished full runs if the held-out value moved as the imagined P(catch) their evaluations log
+    from the evaluation episodes' starts (every `policy.eval_every` steps; every must be a
+    multiple of it; the first measurement only sets the level): the stop step of each restart and the
+    share of policy steps saved. A proxy to choose a rule with, not its outcome: the run's rule reads
+    other starts, and which restarts train can change with it. One line per run, then the total."""
+    saved, total = 0, 0
+    for run_dir in run_dirs:
+        run, po, lines = _policy_of(run_dir)
+        stops = []
+        for rows in lines:
+            curve = {row["step"]: row["eval"]["imagined_catch_prob"] for row in rows if "eval" in row}
+            n = rows[-1]["step"]
+            stop, previous = n, None
+            for k in range(every, n, every):
+                if k not in curve:
+                    raise SystemExit(f"{run_dir}: no evaluation at step {k}: --every must be a multiple of eval_every")
+                if previous is not None and curve[k] - previous < min_gain:
+                    stop = k
+                    break
+                previous = curve[k]
+            stops.append(stop)
+            saved, total = saved + n - stop, total + n
+        emit({"run": run_dir, "model": run.config.model.name, "seed": run.config.seed, "proxy_stops": stops})
+    emit({"every": every, "min_gain": min_gain, "runs": len(run_dirs), "steps_saved_share": round(saved / total, 4)})
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
-        "what", choices=("catch-predictor", "physics", "policy", "restarts", "early-selection", "restart-until")
+        "what",
+        choices=(
+            "catch-predictor",
+            "physics",
+            "policy",
+            "restarts",
+            "early-selection",
+            "restart-until",
+            "plateau",
+            "plateau-proxy",
+        ),
     )
     ap.add_argument("--world-model", help="catch-predictor: a world model checkpoint")
     ap.add_argument(
@@ -246,6 +357,8 @@ def main() -> None:
     ap.add_argument("--at", type=int, nargs="+", default=[100, 200, 300], help="early-selection: select_at_step values")
     ap.add_argument("--window", type=int, default=50, help="early-selection: select_window")
     ap.add_argument("--value", type=float, default=0.85, help="restart-until: restart_until_value")
+    ap.add_argument("--full", nargs="+", help="plateau: the same seeds' runs with every restart trained to the end")
+    ap.add_argument("--min-gain", type=float, default=0.01, help="plateau-proxy: plateau_min_gain")
     ap.add_argument("--episodes", type=int, default=1024, help="exploratory episodes the catch predictor trains on")
     ap.add_argument("--cp-steps", type=int, default=2000, help="catch predictor steps (policy)")
     ap.add_argument("--target", choices=("caught", "soft_catch"), default="soft_catch")
@@ -267,7 +380,13 @@ def main() -> None:
         print(json.dumps({**settings, **row}), flush=True)
 
     cs = C.CatchPredictorSettings()
-    if args.what in ("restarts", "early-selection", "restart-until"):  # their own arguments only
+    if args.what in ("restarts", "early-selection", "restart-until", "plateau", "plateau-proxy"):  # their own only
+        if args.what == "plateau":
+            plateau(args.run, args.full, lambda row: print(json.dumps(row), flush=True))
+            return
+        if args.what == "plateau-proxy":
+            plateau_proxy(args.run, args.every, args.min_gain, lambda row: print(json.dumps(row), flush=True))
+            return
         if args.what == "restart-until":
             restart_until(args.run, args.value, lambda row: print(json.dumps(row), flush=True))
             return

@@ -354,6 +354,18 @@ def test_a_plateau_ends_a_restart_at_its_held_out_value_with_a_full_runs_weights
     chosen = stopped["policy"]["restarts"][stopped["policy"]["chosen_restart"]]["dir"]
     full_at_4 = [row["eval"] for row in read_jsonl(tmp_path / "full" / chosen / "metrics.jsonl") if row["step"] == 4]
     assert stopped["catch_rate"] == full_at_4[0]["real_catch_rate"]
+    # The bench reads the stops from the run's logs, and checks them against the full run's.
+    *rows, totals = run_bench_lines(
+        "catching_validation.py", "plateau", "--run", str(tmp_path / "stopped"), "--full", str(tmp_path / "full")
+    )
+    assert rows[0]["stopped_at"] == [4, 4] and rows[0]["steps"] == [4, 4] and rows[0]["same_evals_as_full"]
+    assert rows[0]["catch_rate"] == round(stopped["catch_rate"], 4) and rows[0]["full_steps"] == 12
+    assert totals["steps_ratio"] == round(8 / 12, 4) and totals["same_evals"]
+    # Its proxy on the full run's logs makes the same stops where the same curve is read.
+    *_, proxy = run_bench_lines(
+        "catching_validation.py", "plateau-proxy", "--run", str(tmp_path / "full"), "--every", "2", "--min-gain", "1.0"
+    )
+    assert proxy["steps_saved_share"] == round(4 / 12, 4)
     # Killed in the second restart's first steps, the run resumes to the same result.
     calls, real_loss = [], PolicyTrainer.stage_loss
 
