@@ -333,6 +333,12 @@ def plateau_proxy(run_dirs: list[str], every: int, min_gain: float, emit) -> Non
     emit({"every": every, "min_gain": min_gain, "runs": len(run_dirs), "steps_saved_share": round(saved / total, 4)})
 
 
+def one_run(runs: list[str]) -> str:
+    if len(runs) != 1:
+        raise SystemExit("restarts: one --run")
+    return runs[0]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
@@ -380,22 +386,16 @@ def main() -> None:
         print(json.dumps({**settings, **row}), flush=True)
 
     cs = C.CatchPredictorSettings()
-    if args.what in ("restarts", "early-selection", "restart-until", "plateau", "plateau-proxy"):  # their own only
-        if args.what == "plateau":
-            plateau(args.run, args.full, lambda row: print(json.dumps(row), flush=True))
-            return
-        if args.what == "plateau-proxy":
-            plateau_proxy(args.run, args.every, args.min_gain, lambda row: print(json.dumps(row), flush=True))
-            return
-        if args.what == "restart-until":
-            restart_until(args.run, args.value, lambda row: print(json.dumps(row), flush=True))
-            return
-        if args.what == "early-selection":
-            early_selection(args.run, args.at, args.window, lambda row: print(json.dumps(row), flush=True))
-            return
-        if len(args.run) != 1:
-            raise SystemExit("restarts: one --run")
-        restarts(args.run[0], args.val_episodes, args.val_seed, lambda row: print(json.dumps(row), flush=True))
+    # The readers of finished runs print their own lines, without the settings of the others.
+    readers = {
+        "plateau": lambda out: plateau(args.run, args.full, out),
+        "plateau-proxy": lambda out: plateau_proxy(args.run, args.every, args.min_gain, out),
+        "restart-until": lambda out: restart_until(args.run, args.value, out),
+        "early-selection": lambda out: early_selection(args.run, args.at, args.window, out),
+        "restarts": lambda out: restarts(one_run(args.run), args.val_episodes, args.val_seed, out),
+    }
+    if args.what in readers:
+        readers[args.what](lambda row: print(json.dumps(row), flush=True))
         return
     if args.what == "catch-predictor":
         wm = load_world_model(args.world_model, world)

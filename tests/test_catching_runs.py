@@ -228,6 +228,22 @@ def test_bench_restarts_deploys_every_restart_on_validation_episodes(tmp_path, c
     assert summary["val_best"] == max(r["val_catch_rate"] for r in rows)
 
 
+def killed_at_policy_step(n: int, monkeypatch, run) -> None:
+    """run(), killed (KeyboardInterrupt) in its n-th policy training step."""
+    calls, real_loss = [], PolicyTrainer.stage_loss
+
+    def killed(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == n:
+            raise KeyboardInterrupt("killed")
+        return real_loss(self, *args, **kwargs)
+
+    monkeypatch.setattr(PolicyTrainer, "stage_loss", killed)
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    monkeypatch.undo()
+
+
 def test_early_restart_choice_trains_on_only_the_restart_its_logs_pick_to_a_full_runs_weights(
     tmp_path, cache, monkeypatch
 ):
@@ -256,18 +272,7 @@ def test_early_restart_choice_trains_on_only_the_restart_its_logs_pick_to_a_full
     assert again["policy"]["chosen_restart"] == pick and again["catch_rate"] == early["catch_rate"]
     # Killed in the kept restart's last step (the 6th policy step: 2 + 2 to choose, then 2 more),
     # the run resumes to the same policy.
-    calls, real_loss = [], PolicyTrainer.stage_loss
-
-    def killed_at_sixth(self, *args, **kwargs):
-        calls.append(1)
-        if len(calls) == 6:
-            raise KeyboardInterrupt("killed")
-        return real_loss(self, *args, **kwargs)
-
-    monkeypatch.setattr(PolicyTrainer, "stage_loss", killed_at_sixth)
-    with pytest.raises(KeyboardInterrupt):
-        catching.run(early_cfg, tmp_path / "killed", progress=False)
-    monkeypatch.undo()
+    killed_at_policy_step(6, monkeypatch, lambda: catching.run(early_cfg, tmp_path / "killed", progress=False))
     assert checkpoint.read(tmp_path / "killed" / dirs[pick] / "checkpoint.pt")["step"] == 3
     resumed = catching.run(early_cfg, tmp_path / "killed", progress=False)
     assert resumed["policy"]["chosen_restart"] == pick and resumed["catch_rate"] == early["catch_rate"]
@@ -366,19 +371,8 @@ def test_a_plateau_ends_a_restart_at_its_held_out_value_with_a_full_runs_weights
         "catching_validation.py", "plateau-proxy", "--run", str(tmp_path / "full"), "--every", "2", "--min-gain", "1.0"
     )
     assert proxy["steps_saved_share"] == round(4 / 12, 4)
-    # Killed in the second restart's first steps, the run resumes to the same result.
-    calls, real_loss = [], PolicyTrainer.stage_loss
-
-    def killed_at_sixth(self, *args, **kwargs):
-        calls.append(1)
-        if len(calls) == 6:
-            raise KeyboardInterrupt("killed")
-        return real_loss(self, *args, **kwargs)
-
-    monkeypatch.setattr(PolicyTrainer, "stage_loss", killed_at_sixth)
-    with pytest.raises(KeyboardInterrupt):
-        catching.run(cfg, tmp_path / "killed", progress=False)
-    monkeypatch.undo()
+    # Killed in the second restart's second step (the 6th policy step), the run resumes to the same result.
+    killed_at_policy_step(6, monkeypatch, lambda: catching.run(cfg, tmp_path / "killed", progress=False))
     resumed = catching.run(cfg, tmp_path / "killed", progress=False)
     assert resumed["catch_rate"] == stopped["catch_rate"]
     assert [r["selection_value"] for r in resumed["policy"]["restarts"]] == [

@@ -246,17 +246,23 @@ def _as_float_logs(logs: dict, where: str) -> dict:
         raise NfwmError(f"{where}: the logs of stage_loss must map names to numbers, got {logs!r}") from None
 
 
-def _evaluate(eval_fn: EvalFn, model: torch.nn.Module, device: torch.device) -> dict:
-    """Run eval_fn without touching the training RNG streams or the model's train mode."""
+def _aside(fn, model: torch.nn.Module, device: torch.device):
+    """fn(model) without gradients, the training's random streams (torch, NumPy, random) left
+    where they were and the model back in train mode: what a run does between its steps."""
     devices = [device.index or 0] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices), torch.no_grad():
         state = (np.random.get_state(), random.getstate())
         try:
-            out = eval_fn(model)
+            return fn(model)
         finally:
             np.random.set_state(state[0])
             random.setstate(state[1])
             model.train()
+
+
+def _evaluate(eval_fn: EvalFn, model: torch.nn.Module, device: torch.device) -> dict:
+    """Run eval_fn without touching the training RNG streams or the model's train mode."""
+    out = _aside(eval_fn, model, device)
     if not isinstance(out, dict):
         raise NfwmError(f"eval_fn must return a dict of numbers, got {type(out).__name__}")
     return {
@@ -265,27 +271,13 @@ def _evaluate(eval_fn: EvalFn, model: torch.nn.Module, device: torch.device) -> 
     }
 
 
-def _measure(plateau_fn, model: torch.nn.Module, device: torch.device) -> float:
-    """The plateau measure of the model (`train.plateau_every`), as `_evaluate` runs an evaluation:
-    without touching the training RNG streams or the model's train mode."""
-    devices = [device.index or 0] if device.type == "cuda" else []
-    with torch.random.fork_rng(devices=devices), torch.no_grad():
-        state = (np.random.get_state(), random.getstate())
-        try:
-            value = float(plateau_fn(model))
-        finally:
-            np.random.set_state(state[0])
-            random.setstate(state[1])
-            model.train()
+def _plateau_check(plateau_fn, model, device, step: int, checks: list, t: TrainConfig) -> dict:
+    """The plateau measure at `step` (`train.plateau_every`; taken as an evaluation is) and whether
+    it ends the stage: a rise under train.plateau_min_gain since the previous one (the stage's
+    first measurement never does)."""
+    value = float(_aside(plateau_fn, model, device))
     if not math.isfinite(value):
         raise NfwmError(f"the plateau measure (train.plateau_every) returned {value}: it must be a finite number")
-    return value
-
-
-def _plateau_check(plateau_fn, model, device, step: int, checks: list, t: TrainConfig) -> dict:
-    """The measurement at `step` and whether it ends the stage: a rise under train.plateau_min_gain
-    since the previous one (the stage's first measurement never does)."""
-    value = _measure(plateau_fn, model, device)
     gain = None if not checks else value - checks[-1]["value"]
     return {"step": step, "value": value, "gain": gain, "stop": gain is not None and gain < t.plateau_min_gain}
 
