@@ -326,7 +326,7 @@ def test_paper_preset_takes_the_quick_presets_experiment_2_recipe():
     package defaults (the first recipe, whose policies went blind)."""
     from nfwm.experiments.catching import settings
 
-    for model in ("neural_field", "vae_lstm", "physics"):
+    for model in ("neural_field", "vae_lstm", "conv_lstm", "physics"):
         q = C.resolve("quick", "catching", "arm", model)
         paper = C.resolve("paper", "catching", "arm", model)
         sq, sp = settings(q), settings(paper)
@@ -335,3 +335,9 @@ def test_paper_preset_takes_the_quick_presets_experiment_2_recipe():
         assert paper.data.world["soft_catch_sigma_m"] == q.data.world["soft_catch_sigma_m"] == 0.3
         assert paper.data.world.get("height") is None  # the paper's 120 x 45 arm (the world's defaults)
     assert settings(C.resolve("paper", "catching", "arm", "physics")).policy.frame_skip is True
+    # Only the ConvLSTM's restarts end at a plateau (docs/decisions.md, "Ending a restart at a plateau").
+    plateau = {
+        m: settings(C.resolve("quick", "catching", "arm", m)).policy.plateau_every
+        for m in ("neural_field", "vae_lstm", "conv_lstm", "physics", "physics_predictor")
+    }
+    assert plateau == {"neural_field": 0, "vae_lstm": 0, "conv_lstm": 100, "physics": 0, "physics_predictor": 0}
