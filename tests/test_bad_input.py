@@ -1110,3 +1110,13 @@ def test_mp4_without_the_ffmpeg_backend_names_the_package(capsys, tmp_path, monk
     with pytest.raises(NfwmError, match="pip install imageio-ffmpeg"):
         viz.write_animation(out / "c.mp4", [np.zeros((4, 4, 3), np.uint8)])
     assert not out.exists()
+
+
+@pytest.mark.parametrize("experiment, world", [("prediction", "ballistic"), ("catching", "arm"), ("crowding", "balls")])
+def test_a_plateau_stop_for_stages_without_a_validation_measure_is_refused_before_anything_is_written(
+    capsys, tmp_path, experiment, world
+):
+    runs = tmp_path / "runs"
+    argv = [*train_argv(runs, experiment=experiment, world=world), "--set", "train.plateau_every=100"]
+    msg = cli_error(capsys, argv, runs)
+    assert msg.startswith("train.plateau_every=100: no stage of a") and "extra.policy.plateau_every" in msg

@@ -82,6 +82,12 @@ def check_buildable(cfg) -> None:
             build_model(cfg.model.name, frame_shape=world.frame_shape, motor_dim=world.action_dim, **cfg.model.kwargs)
         except (TypeError, ValueError) as exc:
             raise NfwmError(f"model.kwargs {cfg.model.kwargs} for {cfg.model.name}: {exc}") from exc
+    if cfg.train.plateau_every > 0:  # fit needs a validation measure to stop on, and these stages have none
+        raise NfwmError(
+            f"train.plateau_every={cfg.train.plateau_every}: no stage of a {cfg.experiment} run trained by the "
+            "run's train section has a validation measure to stop on; set it to 0 (a catching run's policy "
+            "restarts take extra.policy.plateau_every)"
+        )
 
 
 def finished_config_changes(run_dir: str | Path, cfg) -> list[str]:
