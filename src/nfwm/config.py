@@ -110,7 +110,7 @@ class TrainConfig:
     plateau_every: int = 0
     """Every this many steps, measure the stage on held-out validation data (the `plateau_fn` its
     caller gives `fit`, higher better) and end the stage where the measure rose by less than
-    `plateau_min_gain` since the previous measurement; the first can stop it at 2 x plateau_every.
+    `plateau_min_gain` since the previous measurement (so the earliest stop is at 2 x plateau_every).
     The lr schedule stays that of train.steps, so a stage stopped at step k has the weights a full
     one has at step k. 0 = never: every stage runs its steps."""
     plateau_min_gain: float = 0.0
