@@ -198,6 +198,15 @@ def early_selection(run_dirs: list[str], at_steps: list[int], window: int, emit)
         emit({"select_at_step": k, "select_window": window, "runs": len(agree[k]), "agree": sum(agree[k])})
 
 
+def _policy_of(run_dir: str) -> tuple:
+    """A finished catching run, its metrics.json's policy entry and each trained restart's metrics lines."""
+    run = load_run(run_dir)
+    po = (run.metrics or {}).get("policy")
+    if not po:
+        raise SystemExit(f"{run_dir}: not a finished catching run (no policy in its metrics.json)")
+    return run, po, [read_jsonl(f"{run_dir}/{r['dir']}/metrics.jsonl") for r in po["restarts"]]
+
+
 def restart_until(run_dirs: list[str], value: float, emit) -> None:
     """What `policy.restart_until_value = value` would have done on finished catching runs whose
     restarts all trained: the restarts it trains (up to and with the first whose held-out imagined
@@ -206,17 +215,13 @@ def restart_until(run_dirs: list[str], value: float, emit) -> None:
     reported rate) and the training seconds of the restarts it skips (their stages' last wall_s).
     One line per run. The real rates are read, never used: the rule sees the held-out values only."""
     for run_dir in run_dirs:
-        run = load_run(run_dir)
-        po = (run.metrics or {}).get("policy")
-        if (
-            not po
-            or any(r.get("stopped_at") for r in po["restarts"])
-            or any(r["selection_value"] is None for r in po["restarts"])
+        run, po, lines = _policy_of(run_dir)
+        if any(r.get("stopped_at") for r in po["restarts"]) or any(
+            r["selection_value"] is None for r in po["restarts"]
         ):
             raise SystemExit(f"{run_dir}: not a finished catching run whose restarts all trained to the end")
         values = [r["selection_value"] for r in po["restarts"]]
         trained, kept = C.restart_choice(values, value)
-        lines = [read_jsonl(f"{run_dir}/{r['dir']}/metrics.jsonl") for r in po["restarts"]]
         rates = [[row["eval"] for row in rows if "eval" in row][-1]["real_catch_rate"] for rows in lines]
         walls = [rows[-1]["wall_s"] for rows in lines]
         emit(
@@ -236,14 +241,6 @@ def restart_until(run_dirs: list[str], value: float, emit) -> None:
                 "skipped_s": round(sum(walls[trained:]), 1),
             }
         )
-
-
-def _policy_of(run_dir: str) -> tuple:
-    run = load_run(run_dir)
-    po = (run.metrics or {}).get("policy")
-    if not po:
-        raise SystemExit(f"{run_dir}: not a finished catching run (no policy in its metrics.json)")
-    return run, po, [read_jsonl(f"{run_dir}/{r['dir']}/metrics.jsonl") for r in po["restarts"]]
 
 
 def plateau(run_dirs: list[str], full_dirs: list[str] | None, emit) -> None:

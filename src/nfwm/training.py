@@ -610,7 +610,7 @@ def _train(
         target = stage_target(summary, stage, t)
         goals = list(summary["stages"].get(stage, {}).get("goal", []))
         checks = list(summary["stages"].get(stage, {}).get("plateau", []))  # (a resumed stage keeps its own)
-        stopped_at = summary["stages"].get(stage, {}).get("stopped_at")
+        stopped_at = None  # a plateau ends its stage with a checkpoint, so no resumed stage has stopped
         offset = global_step(summary, stages, si, 0)
         ids = {id(p) for p in params}
         # Freeze what this stage does not train: no gradients are computed for it at all.
