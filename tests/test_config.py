@@ -335,9 +335,11 @@ def test_paper_preset_takes_the_quick_presets_experiment_2_recipe():
         assert paper.data.world["soft_catch_sigma_m"] == q.data.world["soft_catch_sigma_m"] == 0.3
         assert paper.data.world.get("height") is None  # the paper's 120 x 45 arm (the world's defaults)
     assert settings(C.resolve("paper", "catching", "arm", "physics")).policy.frame_skip is True
-    # Only the ConvLSTM's restarts end at a plateau (docs/decisions.md, "Ending a restart at a plateau").
-    plateau = {
-        m: settings(C.resolve("quick", "catching", "arm", m)).policy.plateau_every
-        for m in ("neural_field", "vae_lstm", "conv_lstm", "physics", "physics_predictor")
-    }
-    assert plateau == {"neural_field": 0, "vae_lstm": 0, "conv_lstm": 100, "physics": 0, "physics_predictor": 0}
+    # The world models' restarts end at a plateau, the physics baselines' never
+    # (docs/decisions.md, "Ending a restart at a plateau").
+    for preset in ("quick", "paper"):
+        plateau = {
+            m: settings(C.resolve(preset, "catching", "arm", m)).policy.plateau_every
+            for m in ("neural_field", "vae_lstm", "conv_lstm", "physics", "physics_predictor")
+        }
+        assert plateau == {"neural_field": 100, "vae_lstm": 100, "conv_lstm": 100, "physics": 0, "physics_predictor": 0}
