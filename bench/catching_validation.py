@@ -26,6 +26,9 @@ measurement (and the settings).
     # where that rule would stop finished full runs if their held-out value moved as the imagined
     # P(catch) their evaluations log on the evaluation starts (a proxy: those are other starts)
     python bench/catching_validation.py plateau-proxy --run FULL [FULL ...] --every 100 --min-gain 0.01
+    # where a world model's policy loses the catches it imagines: its imagined plan replayed in the
+    # real world, the policy deployed there, and the scorer on the real episodes (validation starts)
+    python bench/catching_validation.py gap --run RUN [RUN ...] --val-episodes 400
 
 RUN is a catching run directory of `nfwm train --experiment catching --preset quick`
 (`restarts` reads its metrics.json and policy stages, the others its world_model/ stage only;
@@ -330,6 +333,39 @@ def plateau_proxy(run_dirs: list[str], every: int, min_gain: float, emit) -> Non
     emit({"every": every, "min_gain": min_gain, "runs": len(run_dirs), "steps_saved_share": round(saved / total, 4)})
 
 
+def gap(run_dirs: list[str], n_episodes: int, val_seed: int, emit) -> None:
+    """`diagnostics.transfer_gap` of each finished world-model catching run's kept policy on
+    `n_episodes` validation starts (seed `val_seed`): one line per run, then the medians over runs."""
+    rows = []
+    for run_dir in run_dirs:
+        run = load_run(run_dir)
+        if not run.finished or not {"world_model", "catch_predictor", "policy"} <= set(run.models):
+            raise SystemExit(f"{run_dir}: not a finished world-model catching run (it needs all three stages)")
+        world = make_world("arm", **run.config.data.world)
+        starts = C.evaluation_starts(world, n_episodes, seed=val_seed)
+        n_obs, m = run.config.data.n_observed, run.models
+        # The reference: the behaviour the catch predictor learned from, on the same number of episodes.
+        reference = C.exploratory_episodes(world, n_episodes, val_seed, n_obs, C.settings(run.config).catch_predictor)
+        t0 = time.perf_counter()
+        out = C.diagnostics.transfer_gap(
+            world, m["world_model"], m["catch_predictor"], m["policy"], starts, n_obs, reference
+        )
+        out.pop("per_episode"), out.pop("rollouts")
+        rows.append({k: round(v, 4) if isinstance(v, float) else v for k, v in out.items()})
+        emit(
+            {
+                "run": run_dir,
+                "model": run.config.model.name,
+                "seed": run.config.seed,
+                "val_seed": val_seed,
+                **rows[-1],
+                "seconds": round(time.perf_counter() - t0, 1),
+            }
+        )
+    keys = [k for k, v in rows[0].items() if isinstance(v, float)]
+    emit({"runs": len(rows), **{f"median_{k}": float(torch.tensor([r[k] for r in rows]).median()) for k in keys}})
+
+
 def one_run(runs: list[str]) -> str:
     if len(runs) != 1:
         raise SystemExit("restarts: one --run")
@@ -349,6 +385,7 @@ def main() -> None:
             "restart-until",
             "plateau",
             "plateau-proxy",
+            "gap",
         ),
     )
     ap.add_argument("--world-model", help="catch-predictor: a world model checkpoint")
@@ -371,7 +408,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--every", type=int, default=100)
     ap.add_argument("--val-seed", type=int, default=C.VALIDATION_EPISODES_SEED)
-    ap.add_argument("--val-episodes", type=int, default=400, help="restarts: validation episodes per policy")
+    ap.add_argument("--val-episodes", type=int, default=400, help="restarts, gap: validation episodes per policy")
     ap.add_argument("--policy-seed", type=int, default=1, help="seed of the policy's initialisation")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
@@ -390,6 +427,7 @@ def main() -> None:
         "restart-until": lambda out: restart_until(args.run, args.value, out),
         "early-selection": lambda out: early_selection(args.run, args.at, args.window, out),
         "restarts": lambda out: restarts(one_run(args.run), args.val_episodes, args.val_seed, out),
+        "gap": lambda out: gap(args.run, args.val_episodes, args.val_seed, out),
     }
     if args.what in readers:
         readers[args.what](lambda row: print(json.dumps(row), flush=True))

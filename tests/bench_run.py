@@ -27,3 +27,12 @@ def run_bench(script: str, *args: str, timeout: float = 600) -> dict:
 def run_bench_lines(script: str, *args: str, timeout: float = 600) -> list[dict]:
     """The JSON objects, one a line, that bench/<script> prints with these arguments (it must exit 0)."""
     return [json.loads(line) for line in bench_stdout(script, *args, timeout=timeout).splitlines()]
+
+
+def bench_error(script: str, *args: str, timeout: float = 600) -> str:
+    """What bench/<script> prints to stderr with these arguments (it must exit non-zero)."""
+    proc = subprocess.run(
+        [sys.executable, str(BENCH / script), *args], capture_output=True, text=True, cwd=BENCH, timeout=timeout
+    )
+    assert proc.returncode != 0, proc.stdout
+    return proc.stderr

@@ -565,3 +565,48 @@ def test_compile_physics_resolves_auto_by_what_torch_can_compile_and_rejects_oth
     for preset in ("quick", "paper"):
         for model in ("physics", "physics_predictor"):
             assert catching.check_config(resolve(preset, "catching", "arm", model)).policy.compile_physics == "off"
+
+
+def _open_loop(policy: Policy, command: float) -> Policy:
+    """The policy made to ignore its frames: the same command logits at every step of every episode."""
+    with torch.no_grad():
+        policy.head.weight.zero_()
+        policy.head.bias.fill_(command)
+    return policy
+
+
+def test_transfer_gap_replays_the_imagined_plan_and_deploys_the_policy():
+    world = tiny_world(catch_line_height_m=0.85)
+    field, predictor, policy, _ = tiny_parts(world)
+    field.eval().requires_grad_(False), predictor.eval().requires_grad_(False), policy.eval()
+    starts = catching.evaluation_starts(world, 12, seed=3)
+    reference = catching.exploratory_episodes(world, 6, seed=1, n_observed=N_OBS, s=catching.CatchPredictorSettings())
+    out = catching.diagnostics.transfer_gap(world, field, predictor, policy, starts, N_OBS, reference)
+    plan, real = out["rollouts"]["plan"], out["rollouts"]["real"]
+    hold = catching.hold_command(world.params)
+    assert torch.equal(plan.states[:, 0], starts) and torch.equal(real.states[:, 0], starts)
+    assert torch.equal(plan.motors[:, : N_OBS - 1], hold.expand(12, N_OBS - 1, 4))
+    # "real" is the deployment the run reports; the imagination is the world model's replay of the plan.
+    deployed = catching.deploy(world, PolicyController(policy, hold, N_OBS), starts)
+    assert torch.equal(real.caught, deployed.caught) and out["real_catch_rate"] == catching.catch_rate(deployed)
+    imagined = torch.sigmoid(predictor(catching.views_of(field, plan, N_OBS, "cpu"))[:, -1])
+    assert torch.allclose(imagined, out["per_episode"]["imagined_final_prob"], atol=1e-6)
+    assert out["plan_catch_rate"] == catching.catch_rate(plan)
+    for key in ("imagined_final_prob", "replayed_final_prob", "plan_blind_mse", "plan_blind_mse_on_ball"):
+        assert 0 <= out[key] <= 1, key
+    assert 0 < out["reference_blind_mse_on_ball"] <= 1 and out["command_gap"] > 0
+
+
+def test_transfer_gap_of_a_policy_that_ignores_its_frames_has_no_plan_real_difference():
+    """An open-loop policy does in the world exactly what it planned in imagination: the whole gap
+    between its imagined and real catches is then the world model's."""
+    world = tiny_world(catch_line_height_m=0.85)
+    field, predictor, policy, _ = tiny_parts(world)
+    field.eval().requires_grad_(False), predictor.eval().requires_grad_(False)
+    starts = catching.evaluation_starts(world, 12, seed=3)
+    out = catching.diagnostics.transfer_gap(world, field, predictor, _open_loop(policy.eval(), 0.8), starts, N_OBS)
+    plan, real = out["rollouts"]["plan"], out["rollouts"]["real"]
+    assert torch.equal(plan.states, real.states) and out["command_gap"] == 0
+    assert out["plan_catch_rate"] == out["real_catch_rate"]
+    assert out["plan_caught_real_missed"] == out["plan_missed_real_caught"] == 0
+    assert "reference_blind_mse_on_ball" not in out

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from bench_run import run_bench_lines
+from bench_run import bench_error, run_bench_lines
 from catching_tiny import WORLD, tiny_config
 from nfwm import checkpoint
 from nfwm.data import EVAL_EPISODES_SEED
@@ -226,6 +226,28 @@ def test_bench_restarts_deploys_every_restart_on_validation_episodes(tmp_path, c
     *rows, summary = bench("--val-episodes", "40")
     assert all(round(r["val_catch_rate"] * 40, 6).is_integer() for r in rows)
     assert summary["val_best"] == max(r["val_catch_rate"] for r in rows)
+
+
+def test_bench_gap_reads_a_finished_world_model_run(finished_runs):
+    """The transfer-gap reader deploys the run's kept policy: on the run's own evaluation episodes its
+    real catch rate is the run's; a run without a world model is refused."""
+    run_dir, out = finished_runs["neural_field"]
+    row, summary = run_bench_lines(
+        "catching_validation.py",
+        "gap",
+        "--run",
+        str(run_dir),
+        "--val-seed",
+        str(EVAL_EPISODES_SEED),
+        "--val-episodes",
+        "6",
+    )
+    assert (row["model"], row["episodes"]) == ("neural_field", 6)
+    assert row["real_catch_rate"] == round(out["catch_rate"], 4)
+    assert 0 <= row["imagined_final_prob"] <= 1 and 0 <= row["plan_catch_rate"] <= 1
+    assert summary["runs"] == 1 and summary["median_real_catch_rate"] == pytest.approx(row["real_catch_rate"])
+    error = bench_error("catching_validation.py", "gap", "--run", str(finished_runs["physics"][0]), timeout=300)
+    assert "not a finished world-model catching run" in error
 
 
 def killed_at_policy_step(n: int, monkeypatch, run) -> None:

@@ -7,9 +7,20 @@ import torch
 from torch import Tensor
 
 from ...models.catch_predictor import CatchPredictor
+from ...models.policy import PolicyController, PolicyTrainer, WorldModelSimulator
 from ...worlds import Rollout, World
-from .data import EVAL_BATCH, views_of, without_ball
+from .data import EVAL_BATCH, deploy, hold_command, starts_of, views_of, without_ball
 from .settings import CatchingSettings
+
+
+def auc(scores: Tensor, positive: Tensor) -> float:
+    """Area under the ROC curve of scores (N,) for the 0/1 classes `positive` (N,): the probability
+    that a random positive scores above a random negative (ties count 1/2); NaN with one class."""
+    pos, neg = scores[positive], scores[~positive]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    above = (pos[:, None] > neg[None, :]).float() + 0.5 * (pos[:, None] == neg[None, :]).float()  # (P, N)
+    return float(above.mean())
 
 
 def blind_mse(world_model, rollout: Rollout, n_observed: int, device) -> float:
@@ -150,3 +161,83 @@ def rollout_arrays(test: Rollout, world_model, n_obs: int, s: CatchingSettings, 
         if channels is not None:
             out["motor_channels"] = channels.numpy()  # (k, T-1, 4, H, W) the motor-gated field maps
     return out
+
+
+@torch.no_grad()
+def transfer_gap(
+    world: World,
+    world_model,
+    predictor: CatchPredictor,
+    policy,
+    starts: Tensor,
+    n_observed: int,
+    reference: Rollout | None = None,
+) -> dict:
+    """Where a world model's policy loses, in the real world, the catches it imagines (CPU, float32).
+
+    From the same start states (N, S), four episodes each:
+      imagined   the policy inside the frozen world model (its training protocol), scored by the
+                 frozen predictor: P(caught by the end);
+      plan       the imagined commands replayed open loop in the real simulator;
+      real       the policy deployed in the real simulator, reading real frames (its reported rate);
+      replayed   the real episode replayed by the frozen world model (its real commands), scored by
+                 the frozen predictor, as in the predictor's training data.
+    imagined - plan is the world model's error under the policy's own commands (its plan does not
+    do in the world what it does in imagination); plan - real is the policy's response to real frames
+    (its behaviour in the world differs from its imagined plan). The predictor's AUC on the replayed
+    episodes against their real outcome says whether the scorer itself can tell a real catch from a
+    miss of this policy. The world model's blind error on the plan's real frames is given over the
+    whole frame and over the real ball's pixels, and, with `reference` (real episodes of other
+    behaviour, e.g. exploratory ones), on the ball's pixels of their replay too: a policy whose plan
+    the world model gets much more wrong than the behaviour it learned from exploits it. Beside the
+    means: per episode arrays (N,), and the "plan" and "real" rollouts themselves."""
+    n = len(starts)
+    hold = hold_command(world.params)
+    es = starts_of(world, starts, n_observed)
+    trainer = PolicyTrainer(policy, WorldModelSimulator(world_model), hold, world.params.episode_steps, predictor)
+    imagined_views, imagined_actions = [], []
+    for i in range(0, n, EVAL_BATCH):
+        out = trainer.rollout(es.frames[i : i + EVAL_BATCH], es.states[i : i + EVAL_BATCH], n_observed)
+        imagined_views.append(out["views"])  # (b, T, 1, H, W)
+        imagined_actions.append(out["actions"])  # (b, T-1, 4)
+    views, actions = torch.cat(imagined_views), torch.cat(imagined_actions)
+    # simulate reads a command per state; the last state's is never applied.
+    plan_actions = torch.cat([actions, actions[:, -1:]], dim=1)  # (N, T, 4)
+    plan = world.simulate(n, world.params.episode_steps, torch.Generator(), actions=plan_actions, state=starts)
+    real = deploy(world, PolicyController(policy, hold, n_observed), starts)
+
+    def final_prob(v: Tensor) -> Tensor:
+        return torch.cat([torch.sigmoid(predictor(v[i : i + EVAL_BATCH])[:, -1]) for i in range(0, len(v), EVAL_BATCH)])
+
+    p_imagined = final_prob(views)  # (N,)
+    p_replayed = final_prob(views_of(world_model, real, n_observed, "cpu"))  # (N,)
+    p_real_frames = final_prob(real.frames)  # (N,)
+    plan_caught, real_caught = plan.caught[:, -1], real.caught[:, -1]  # (N,) bool
+    driven = slice(n_observed - 1, world.params.episode_steps - 1)  # the steps the policy commands
+    blind = (views[:, n_observed:] - plan.frames[:, n_observed:]) ** 2  # (N, T - n_obs, 1, H, W)
+    ball = plan.masks[:, n_observed:, 1:2]  # (N, T - n_obs, 1, H, W) bool, the real ball
+    out = {}
+    if reference is not None:
+        ref = (views_of(world_model, reference, n_observed, "cpu") - reference.frames)[:, n_observed:] ** 2
+        out["reference_blind_mse_on_ball"] = float(ref[reference.masks[:, n_observed:, 1:2]].mean())
+    return out | {
+        "episodes": n,
+        "imagined_final_prob": float(p_imagined.mean()),
+        "plan_catch_rate": float(plan_caught.float().mean()),
+        "real_catch_rate": float(real_caught.float().mean()),
+        "replayed_final_prob": float(p_replayed.mean()),
+        "replayed_auc": auc(p_replayed, real_caught),
+        "real_frames_auc": auc(p_real_frames, real_caught),
+        "plan_caught_real_missed": float((plan_caught & ~real_caught).float().mean()),
+        "plan_missed_real_caught": float((~plan_caught & real_caught).float().mean()),
+        "command_gap": float((plan.motors[:, driven] - real.motors[:, driven]).abs().mean()),
+        "plan_blind_mse": float(blind.mean()),
+        "plan_blind_mse_on_ball": float(blind[ball].mean()) if bool(ball.any()) else float("nan"),
+        "per_episode": {
+            "imagined_final_prob": p_imagined,
+            "replayed_final_prob": p_replayed,
+            "plan_caught": plan_caught,
+            "real_caught": real_caught,
+        },
+        "rollouts": {"plan": plan, "real": real},
+    }

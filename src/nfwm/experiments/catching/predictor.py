@@ -27,6 +27,7 @@ from .data import (
     predictor_episodes,
     views_of,
 )
+from .diagnostics import auc
 from .settings import CATCH_TEST_SEED, CatchPredictorSettings
 from .stages import final_loss, read_json, run_stage, stage_config, timed
 
@@ -50,16 +51,6 @@ def catch_predictor_config(
         extra={"catch_predictor": dataclasses.asdict(cs)},
         upstream=config_hash(upstream),
     )
-
-
-def auc(scores: Tensor, positive: Tensor) -> float:
-    """Area under the ROC curve of scores (N,) for the 0/1 classes `positive` (N,): the probability
-    that a random positive scores above a random negative (ties count 1/2); NaN with one class."""
-    pos, neg = scores[positive], scores[~positive]
-    if len(pos) == 0 or len(neg) == 0:
-        return float("nan")
-    above = (pos[:, None] > neg[None, :]).float() + 0.5 * (pos[:, None] == neg[None, :]).float()  # (P, N)
-    return float(above.mean())
 
 
 @torch.no_grad()
