@@ -333,9 +333,10 @@ def plateau_proxy(run_dirs: list[str], every: int, min_gain: float, emit) -> Non
     emit({"every": every, "min_gain": min_gain, "runs": len(run_dirs), "steps_saved_share": round(saved / total, 4)})
 
 
-def gap(run_dirs: list[str], n_episodes: int, val_seed: int, emit) -> None:
-    """`diagnostics.transfer_gap` of each finished world-model catching run's kept policy on
-    `n_episodes` validation starts (seed `val_seed`): one line per run, then the medians over runs."""
+def gap(run_dirs: list[str], n_episodes: int, val_seed: int, restart: int | None, emit) -> None:
+    """`diagnostics.transfer_gap` of each finished world-model catching run's kept policy (or its
+    restart `restart`) on `n_episodes` validation starts (seed `val_seed`): one line per run, then
+    the medians over runs."""
     rows = []
     for run_dir in run_dirs:
         run = load_run(run_dir)
@@ -343,7 +344,14 @@ def gap(run_dirs: list[str], n_episodes: int, val_seed: int, emit) -> None:
             raise SystemExit(f"{run_dir}: not a finished world-model catching run (it needs all three stages)")
         world = make_world("arm", **run.config.data.world)
         starts = C.evaluation_starts(world, n_episodes, seed=val_seed)
-        n_obs, m = run.config.data.n_observed, run.models
+        n_obs, m = run.config.data.n_observed, dict(run.models)
+        if restart is not None:
+            trained = run.metrics["policy"]["restarts"]
+            if not 0 <= restart < len(trained):
+                raise SystemExit(
+                    f"{run_dir}: no restart {restart} (it trained {len(trained)}): pass --restart 0-{len(trained) - 1}"
+                )
+            m["policy"] = from_pretrained(Path(run_dir) / trained[restart]["dir"])
         # The reference: the behaviour the catch predictor learned from, on the same number of episodes.
         reference = C.exploratory_episodes(world, n_episodes, val_seed, n_obs, C.settings(run.config).catch_predictor)
         t0 = time.perf_counter()
@@ -358,6 +366,7 @@ def gap(run_dirs: list[str], n_episodes: int, val_seed: int, emit) -> None:
                 "model": run.config.model.name,
                 "seed": run.config.seed,
                 "val_seed": val_seed,
+                "restart": run.metrics["policy"]["chosen_restart"] if restart is None else restart,
                 **rows[-1],
                 "seconds": round(time.perf_counter() - t0, 1),
             }
@@ -409,6 +418,7 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=100)
     ap.add_argument("--val-seed", type=int, default=C.VALIDATION_EPISODES_SEED)
     ap.add_argument("--val-episodes", type=int, default=400, help="restarts, gap: validation episodes per policy")
+    ap.add_argument("--restart", type=int, help="gap: this policy restart instead of the kept one")
     ap.add_argument("--policy-seed", type=int, default=1, help="seed of the policy's initialisation")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
@@ -427,7 +437,7 @@ def main() -> None:
         "restart-until": lambda out: restart_until(args.run, args.value, out),
         "early-selection": lambda out: early_selection(args.run, args.at, args.window, out),
         "restarts": lambda out: restarts(one_run(args.run), args.val_episodes, args.val_seed, out),
-        "gap": lambda out: gap(args.run, args.val_episodes, args.val_seed, out),
+        "gap": lambda out: gap(args.run, args.val_episodes, args.val_seed, args.restart, out),
     }
     if args.what in readers:
         readers[args.what](lambda row: print(json.dumps(row), flush=True))

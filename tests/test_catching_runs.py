@@ -246,8 +246,11 @@ def test_bench_gap_reads_a_finished_world_model_run(finished_runs):
     assert row["real_catch_rate"] == round(out["catch_rate"], 4)
     assert 0 <= row["imagined_final_prob"] <= 1 and 0 <= row["plan_catch_rate"] <= 1
     assert summary["runs"] == 1 and summary["median_real_catch_rate"] == pytest.approx(row["real_catch_rate"])
+    assert row["restart"] == out["policy"]["chosen_restart"]
     error = bench_error("catching_validation.py", "gap", "--run", str(finished_runs["physics"][0]), timeout=300)
     assert "not a finished world-model catching run" in error
+    error = bench_error("catching_validation.py", "gap", "--run", str(run_dir), "--restart", "7", timeout=300)
+    assert "no restart 7" in error
 
 
 def killed_at_policy_step(n: int, monkeypatch, run) -> None:
