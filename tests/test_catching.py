@@ -592,9 +592,10 @@ def test_transfer_gap_replays_the_imagined_plan_and_deploys_the_policy():
     imagined = torch.sigmoid(predictor(catching.views_of(field, plan, N_OBS, "cpu"))[:, -1])
     assert torch.allclose(imagined, out["per_episode"]["imagined_final_prob"], atol=1e-6)
     assert out["plan_catch_rate"] == catching.catch_rate(plan)
-    for key in ("imagined_final_prob", "replayed_final_prob", "plan_blind_mse", "plan_blind_mse_on_ball"):
+    for key in ("imagined_final_prob", "replayed_final_prob", "plan_blind_mse", "plan_blind_mse_on_ball_before_catch"):
         assert 0 <= out[key] <= 1, key
     assert 0 < out["reference_blind_mse_on_ball"] <= 1 and out["command_gap"] > 0
+    assert 0 < out["reference_blind_mse_on_ball_before_catch"] <= 1
 
 
 def test_transfer_gap_of_a_policy_that_ignores_its_frames_has_no_plan_real_difference():

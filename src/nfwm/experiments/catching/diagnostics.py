@@ -216,10 +216,17 @@ def transfer_gap(
     driven = slice(n_observed - 1, world.params.episode_steps - 1)  # the steps the policy commands
     blind = (views[:, n_observed:] - plan.frames[:, n_observed:]) ** 2  # (N, T - n_obs, 1, H, W)
     ball = plan.masks[:, n_observed:, 1:2]  # (N, T - n_obs, 1, H, W) bool, the real ball
+    # Before the catch: once caught the ball moves with the hand, which babbling (where catches are
+    # rare) hardly shows, so a plan that catches more is judged on more of those frames.
+    flying = ball & ~plan.caught[:, n_observed:, None, None, None]  # (N, T - n_obs, 1, H, W)
     out = {}
     if reference is not None:
         ref = (views_of(world_model, reference, n_observed, "cpu") - reference.frames)[:, n_observed:] ** 2
-        out["reference_blind_mse_on_ball"] = float(ref[reference.masks[:, n_observed:, 1:2]].mean())
+        ref_ball = reference.masks[:, n_observed:, 1:2]
+        out["reference_blind_mse_on_ball"] = float(ref[ref_ball].mean())
+        out["reference_blind_mse_on_ball_before_catch"] = float(
+            ref[ref_ball & ~reference.caught[:, n_observed:, None, None, None]].mean()
+        )
     return out | {
         "episodes": n,
         "imagined_final_prob": float(p_imagined.mean()),
@@ -233,6 +240,7 @@ def transfer_gap(
         "command_gap": float((plan.motors[:, driven] - real.motors[:, driven]).abs().mean()),
         "plan_blind_mse": float(blind.mean()),
         "plan_blind_mse_on_ball": float(blind[ball].mean()) if bool(ball.any()) else float("nan"),
+        "plan_blind_mse_on_ball_before_catch": float(blind[flying].mean()) if bool(flying.any()) else float("nan"),
         "per_episode": {
             "imagined_final_prob": p_imagined,
             "replayed_final_prob": p_replayed,
