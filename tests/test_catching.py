@@ -596,6 +596,7 @@ def test_transfer_gap_replays_the_imagined_plan_and_deploys_the_policy():
         assert 0 <= out[key] <= 1, key
     assert 0 < out["reference_blind_mse_on_ball"] <= 1 and out["command_gap"] > 0
     assert 0 < out["reference_blind_mse_on_ball_before_catch"] <= 1
+    assert 0 < out["plan_blind_mse_on_arm"] <= 1 and 0 < out["reference_blind_mse_on_arm"] <= 1
 
 
 def test_transfer_gap_of_a_policy_that_ignores_its_frames_has_no_plan_real_difference():

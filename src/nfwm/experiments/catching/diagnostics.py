@@ -187,10 +187,11 @@ def transfer_gap(
     (its behaviour in the world differs from its imagined plan). The predictor's AUC on the replayed
     episodes against their real outcome says whether the scorer itself can tell a real catch from a
     miss of this policy. The world model's blind error on the plan's real frames is given over the
-    whole frame and over the real ball's pixels, and, with `reference` (real episodes of other
-    behaviour, e.g. exploratory ones), on the ball's pixels of their replay too: a policy whose plan
-    the world model gets much more wrong than the behaviour it learned from exploits it. Beside the
-    means: per episode arrays (N,), and the "plan" and "real" rollouts themselves."""
+    whole frame, over the real arm's pixels and over the real ball's (all of them, and those of the
+    steps before the ball is caught), and, with `reference` (real episodes of other behaviour, e.g.
+    exploratory ones), the same on their replay: a policy whose plan the world model gets much more
+    wrong than the behaviour it learned from exploits it. Beside the means: per episode arrays (N,),
+    and the "plan" and "real" rollouts themselves."""
     n = len(starts)
     hold = hold_command(world.params)
     es = starts_of(world, starts, n_observed)
@@ -227,6 +228,7 @@ def transfer_gap(
         out["reference_blind_mse_on_ball_before_catch"] = float(
             ref[ref_ball & ~reference.caught[:, n_observed:, None, None, None]].mean()
         )
+        out["reference_blind_mse_on_arm"] = float(ref[reference.masks[:, n_observed:, 0:1]].mean())
     return out | {
         "episodes": n,
         "imagined_final_prob": float(p_imagined.mean()),
@@ -241,6 +243,7 @@ def transfer_gap(
         "plan_blind_mse": float(blind.mean()),
         "plan_blind_mse_on_ball": float(blind[ball].mean()) if bool(ball.any()) else float("nan"),
         "plan_blind_mse_on_ball_before_catch": float(blind[flying].mean()) if bool(flying.any()) else float("nan"),
+        "plan_blind_mse_on_arm": float(blind[plan.masks[:, n_observed:, 0:1]].mean()),
         "per_episode": {
             "imagined_final_prob": p_imagined,
             "replayed_final_prob": p_replayed,
