@@ -31,7 +31,8 @@ measurement (and the settings).
     python bench/catching_validation.py gap --run RUN [RUN ...] --val-episodes 400
 
 RUN is a catching run directory of `nfwm train --experiment catching --preset quick`
-(`restarts` reads its metrics.json and policy stages, the others its world_model/ stage only;
+(`restarts` reads its metrics.json and policy stages, `gap` its three stages, the others its
+world_model/ stage only;
 a world model alone is trained with `--set extra.catch_predictor.steps=1 --set
 extra.policy.steps=1`). The world is the quick preset's arm (23 x 60, dt 0.02 s, 2 substeps,
 24-step episodes; `restarts` takes the run's own); the optimiser is Adam with 10 warmup steps
@@ -43,6 +44,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import time
 from pathlib import Path
 
@@ -372,7 +374,7 @@ def gap(run_dirs: list[str], n_episodes: int, val_seed: int, restart: int | None
             }
         )
     keys = [k for k, v in rows[0].items() if isinstance(v, float)]
-    emit({"runs": len(rows), **{f"median_{k}": float(torch.tensor([r[k] for r in rows]).median()) for k in keys}})
+    emit({"runs": len(rows), **{f"median_{k}": round(statistics.median(r[k] for r in rows), 5) for k in keys}})
 
 
 def one_run(runs: list[str]) -> str:
