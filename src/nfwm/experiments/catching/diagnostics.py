@@ -23,6 +23,12 @@ def auc(scores: Tensor, positive: Tensor) -> float:
     return float(above.mean())
 
 
+@torch.no_grad()
+def predictor_logits(predictor: CatchPredictor, views: Tensor, device="cpu") -> Tensor:
+    """(N, T) the catch predictor's logits of views (N, T, 1, H, W), EVAL_BATCH episodes at a time, on the CPU."""
+    return torch.cat([predictor(views[i : i + EVAL_BATCH].to(device)).cpu() for i in range(0, len(views), EVAL_BATCH)])
+
+
 def blind_mse(world_model, rollout: Rollout, n_observed: int, device) -> float:
     """The frozen world model's MSE over the blind steps while it replays the rollout."""
     blind = views_of(world_model, rollout, n_observed, device)[:, n_observed:]  # (N, T - n_obs, 1, H, W)
@@ -51,12 +57,7 @@ def ball_probe(
     out = {}
     for key, rollout in (("with_ball", episodes), ("without_ball", removed)):
         views = views_of(world_model, rollout, n_observed, device, precision)
-        prob = torch.cat(
-            [
-                torch.sigmoid(predictor(views[i : i + EVAL_BATCH].to(device))).cpu()
-                for i in range(0, len(views), EVAL_BATCH)
-            ]
-        )  # (N, T)
+        prob = torch.sigmoid(predictor_logits(predictor, views, device))  # (N, T)
         out[f"final_prob_{key}"] = float(prob[:, -1].mean())
         out[f"value_{key}"] = float(prob.mean())
     out["final_prob_ratio"] = out["final_prob_without_ball"] / max(out["final_prob_with_ball"], 1e-12)
@@ -208,7 +209,7 @@ def transfer_gap(
     real = deploy(world, PolicyController(policy, hold, n_observed), starts)
 
     def final_prob(v: Tensor) -> Tensor:
-        return torch.cat([torch.sigmoid(predictor(v[i : i + EVAL_BATCH])[:, -1]) for i in range(0, len(v), EVAL_BATCH)])
+        return torch.sigmoid(predictor_logits(predictor, v)[:, -1])  # (N,)
 
     p_imagined = final_prob(views)  # (N,)
     p_replayed = final_prob(views_of(world_model, real, n_observed, "cpu"))  # (N,)

@@ -18,16 +18,8 @@ from ...models.catch_predictor import CatchPredictor
 from ...precision import resolve_precision
 from ...training import derive_seed
 from . import diagnostics
-from .data import (
-    EVAL_BATCH,
-    LabelledViews,
-    catch_rate,
-    catch_targets,
-    exploratory_episodes,
-    predictor_episodes,
-    views_of,
-)
-from .diagnostics import auc
+from .data import LabelledViews, catch_rate, catch_targets, exploratory_episodes, predictor_episodes, views_of
+from .diagnostics import auc, predictor_logits
 from .settings import CATCH_TEST_SEED, CatchPredictorSettings
 from .stages import final_loss, read_json, run_stage, stage_config, timed
 
@@ -60,9 +52,7 @@ def catch_accuracy(predictor: CatchPredictor, views: Tensor, caught: Tensor, tar
     accuracy, the last step's AUC (threshold-free, the measure that also fits a predictor of
     soft targets), and the BCE against the `targets` it was trained on."""
     predictor.eval()
-    logits = torch.cat(
-        [predictor(views[i : i + EVAL_BATCH].to(device)).cpu() for i in range(0, len(views), EVAL_BATCH)]
-    )
+    logits = predictor_logits(predictor, views, device)  # (N, T)
     predictor.train()
     right = (logits > 0) == (caught > 0.5)  # (N, T)
     final_true, final_pred = caught[:, -1] > 0.5, logits[:, -1] > 0
