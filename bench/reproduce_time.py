@@ -3,19 +3,29 @@
     python bench/reproduce_time.py runs                 # the runs directory of `make reproduce`
     python bench/reproduce_time.py runs --wall-s 2950   # also the end-to-end time measured outside
     python bench/reproduce_time.py runs --against old_runs   # beside another grid's times
+    python bench/reproduce_time.py runs --wall-s 7900 5200  # a grid run in two parts (stopped, resumed)
 
 Reads `RUNS/sweep.jsonl` (the sweep's own log: start and end of every run, of the sweep)
 and each run's `metrics.json` (`wall_time_s`: the time of each phase inside the run).
 Prints one JSON object:
 
-    sweep_wall_s          first run start to sweep end (the grid, then the report)
+    sweep_wall_s          first run start to sweep end (the grid, then the report); for a
+                          grid run in parts (stopped, then the same command again) the sum of
+                          the parts' spans, each from its first run start to its sweep end
+    parts                 per sweep (each `sweep_start`): its span, the runs it finished and
+                          the runs it stopped
     per_experiment        runs, summed run time (each run's wall time in its own process,
                           with the Python start-up), and the phases summed over its runs
-    shares                of the summed run time: data generation, training, analysis
+    per_group             runs and summed run time per experiment/world/model
+    interrupted_s         the run time of attempts a stop cut short (their work up to the last
+                          checkpoint is kept, the rest is redone on resume); counted in
+                          summed_run_s, not in the phases or the shares
+    shares                of the finished runs' summed time: data generation, training, analysis
                           (evaluation, deployment, rollouts.npz, metrics.json) and the rest
                           (process start-up, imports, model building)
     outside_sweep_s       --wall-s minus sweep_wall_s: the set-up (virtualenv, install) and the
-                          report with its figures, which run before and after the sweep
+                          report with its figures, which run before and after the sweep (with
+                          one --wall-s per part, their sum)
     against               with --against OTHER_RUNS: per group (experiment/world/model) the summed
                           run time here and there and their ratio, how many runs recorded the same
                           metrics.json to every digit but its timings (every stage's losses, the
@@ -96,18 +106,55 @@ def against(runs: Path, other: Path) -> dict:
     }
 
 
+def _parts(log: list[dict]) -> list[dict]:
+    """The sweeps of one runs directory, in order: a grid stopped and run again has several. Each
+    spans from its first run start to its sweep end (or, if it has none, its last record)."""
+    parts, current = [], None
+    for r in log:
+        if r["event"] == "sweep_start" or current is None:
+            current = {"records": []}
+            parts.append(current)
+        current["records"].append(r)
+    out = []
+    for p in parts:
+        recs = p["records"]
+        starts = [r for r in recs if r["event"] == "start"]
+        ends = [r for r in recs if r["event"] == "sweep_end"]
+        last = ends[-1] if ends else recs[-1]
+        out.append(
+            {
+                "started": (starts or recs)[0]["time"],
+                "span_s": round(_time(last) - _time(starts[0]), 1) if starts else 0.0,
+                "ended_by_sweep_end": bool(ends),
+                "runs_finished": sum(1 for r in recs if r["event"] == "end" and r.get("status") == "done"),
+                "runs_stopped": sum(1 for r in recs if r["event"] == "end" and r.get("status") == "interrupted"),
+            }
+        )
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs")
-    ap.add_argument("--wall-s", type=float, default=None, help="end-to-end seconds measured outside (make reproduce)")
+    ap.add_argument(
+        "--wall-s",
+        type=float,
+        nargs="+",
+        default=None,
+        help="end-to-end seconds measured outside (make reproduce); one per part for a grid run in parts",
+    )
     ap.add_argument("--against", type=Path, default=None, help="another grid's runs directory to compare times with")
     args = ap.parse_args()
     runs = Path(args.runs)
     log = _sweep_log(runs)
-    starts = [r for r in log if r["event"] == "start"]
     ends = _finished(log)
-    sweep_end = [r for r in log if r["event"] == "sweep_end"]
+    parts = _parts(log)
+    complete = bool(parts) and parts[-1]["ended_by_sweep_end"] and any(p["span_s"] for p in parts)
+    sweep_wall = round(sum(p["span_s"] for p in parts), 1) if complete else None
+    wall = None if args.wall_s is None else round(sum(args.wall_s), 1)
+    interrupted = [r for r in log if r["event"] == "end" and r.get("status") == "interrupted"]
     per = defaultdict(lambda: {"runs": 0, "run_s": 0.0, "phases_s": defaultdict(float)})
+    groups = defaultdict(lambda: {"runs": 0, "run_s": 0.0})
     totals = defaultdict(float)
     for key, end in ends.items():
         exp = key.split("/")[0]
@@ -115,6 +162,9 @@ def main() -> None:
         e = per[exp]
         e["runs"] += 1
         e["run_s"] += end["wall_s"]
+        g = groups[key.rsplit("/", 1)[0]]
+        g["runs"] += 1
+        g["run_s"] += end["wall_s"]
         totals["run"] += end["wall_s"]
         for phase, seconds in metrics["wall_time_s"].items():
             e["phases_s"][phase] += seconds
@@ -124,12 +174,12 @@ def main() -> None:
     out = {
         "runs_dir": str(runs),
         "finished_runs": len(ends),
-        "sweep_wall_s": round(_time(sweep_end[-1]) - _time(starts[0]), 1) if sweep_end and starts else None,
-        "end_to_end_wall_s": args.wall_s,
-        "outside_sweep_s": None
-        if args.wall_s is None or not (sweep_end and starts)
-        else round(args.wall_s - (_time(sweep_end[-1]) - _time(starts[0])), 1),
-        "summed_run_s": round(totals["run"], 1),
+        "sweep_wall_s": sweep_wall,
+        "parts": parts,
+        "end_to_end_wall_s": wall,
+        "outside_sweep_s": None if wall is None or sweep_wall is None else round(wall - sweep_wall, 1),
+        "summed_run_s": round(totals["run"] + sum(r["wall_s"] for r in interrupted), 1),
+        "interrupted_s": round(sum(r["wall_s"] for r in interrupted), 1),
         "shares": {k: round(totals[k] / totals["run"], 3) for k in ("data", "training", "analysis", "rest")}
         if totals["run"]
         else None,
@@ -141,6 +191,7 @@ def main() -> None:
             }
             for k, v in sorted(per.items())
         },
+        "per_group": {k: {"runs": v["runs"], "run_s": round(v["run_s"], 1)} for k, v in sorted(groups.items())},
     }
     if args.against is not None:
         out["against"] = against(runs, args.against)

@@ -67,3 +67,47 @@ def test_against_times_the_runs_with_the_same_metrics_apart(tmp_path):
     assert groups["prediction/ballistic/vae_lstm"]["ratio"] == 0.5
     same = out["against"]["runs_with_the_same_results"]
     assert (same["runs"], same["run_s"], same["against_s"], same["ratio"]) == (2, 252.0, 210.0, 1.2)
+
+
+def test_a_grid_run_in_parts_sums_the_parts_and_counts_the_stopped_attempts(tmp_path):
+    """A grid stopped once and run again: the sweep's wall time is the sum of the two parts' spans
+    (not the first start to the last end, which holds the pause between them), and the stopped
+    attempt's run time counts in the summed run time but not in the finished runs' phases."""
+    a, b = "prediction/ballistic/neural_field/seed0", "prediction/ballistic/vae_lstm/seed0"
+
+    def rec(t: str, **kw) -> dict:
+        return {"time": f"2026-01-01T{t}+00:00", **kw}
+
+    lines = [
+        rec("00:00:00", event="sweep_start"),
+        rec("00:00:01", event="start", run=a),
+        rec("00:00:01", event="start", run=b),
+        rec("00:01:41", event="end", run=a, status="done", wall_s=100.0),
+        rec("00:03:21", event="end", run=b, status="interrupted", wall_s=200.0),
+        rec("00:03:21", event="sweep_end", returncode=143),
+        # a pause, then the same command again: the finished run is skipped
+        rec("05:00:00", event="sweep_start"),
+        rec("05:00:02", event="start", run=b),
+        rec("05:02:32", event="end", run=b, status="done", wall_s=150.0),
+        rec("05:02:40", event="sweep_end", returncode=0),
+    ]
+    (tmp_path / "sweep.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    for key, train_s in ((a, 90.0), (b, 140.0)):
+        (tmp_path / key).mkdir(parents=True)
+        (tmp_path / key / "metrics.json").write_text(json.dumps(metrics(1e-3, train_s)))
+    cmd = [sys.executable, str(ROOT / "bench" / "reproduce_time.py"), str(tmp_path), "--wall-s", "300", "200"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert [(p["span_s"], p["runs_finished"], p["runs_stopped"]) for p in out["parts"]] == [
+        (200.0, 1, 1),
+        (158.0, 1, 0),
+    ]
+    assert out["sweep_wall_s"] == 358.0 and out["end_to_end_wall_s"] == 500.0 and out["outside_sweep_s"] == 142.0
+    assert out["summed_run_s"] == 450.0 and out["interrupted_s"] == 200.0
+    assert out["per_group"] == {
+        "prediction/ballistic/neural_field": {"runs": 1, "run_s": 100.0},
+        "prediction/ballistic/vae_lstm": {"runs": 1, "run_s": 150.0},
+    }
+    # the shares are of the finished runs' 250 s: 230 s of training
+    assert out["shares"]["training"] == round(230 / 250, 3)
