@@ -179,7 +179,7 @@ def main() -> None:
         "end_to_end_wall_s": wall,
         "outside_sweep_s": None if wall is None or sweep_wall is None else round(wall - sweep_wall, 1),
         "summed_run_s": round(totals["run"] + sum(r["wall_s"] for r in interrupted), 1),
-        "interrupted_s": round(sum(r["wall_s"] for r in interrupted), 1),
+        "interrupted_s": round(sum((r["wall_s"] for r in interrupted), 0.0), 1),
         "shares": {k: round(totals[k] / totals["run"], 3) for k in ("data", "training", "analysis", "rest")}
         if totals["run"]
         else None,
