@@ -57,7 +57,7 @@ from nfwm.config import resolve
 from nfwm.experiments import catching
 from nfwm.models import build_model
 from nfwm.models.catch_predictor import CatchPredictor
-from nfwm.models.policy import PhysicsSimulator, Policy, PolicyTrainer, WorldModelSimulator
+from nfwm.models.policy import PhysicsSimulator, WorldModelSimulator
 from nfwm.training import autocast, cpu_has_amx, resolve_device
 from nfwm.worlds import make_world
 
@@ -103,43 +103,29 @@ def _catch_predictor_job(device):
     ).to(device)
     rollout = catching.exploratory_episodes(world, cs.batch_size, 0, cfg.data.n_observed, cs)
     labels = catching.catch_targets(world, rollout, cs.target)[..., None]  # (B, T, 1)
-    return model, (rollout.frames.to(device), labels.to(device), cfg.data.n_observed), cfg.train.grad_clip
+    return model, (rollout.frames.to(device), labels.to(device), cfg.data.n_observed), cs.grad_clip
 
 
 def _policy_job(simulator_name: str, device):
-    cfg, s, world = _catching_parts(device)
+    """The policy stage's trainer as the quick preset builds it for this simulator's runs (the
+    physics baseline's own policy settings, the world models' theirs) and one batch of starts."""
+    cfg = resolve("quick", "catching", "arm", simulator_name)
+    s, world = catching.settings(cfg), make_world("arm", **cfg.data.world)
     ps, cs = s.policy, s.catch_predictor
     torch.manual_seed(0)
     predictor, scorer = None, s.physics_scorer
     if simulator_name == "physics":
         simulator = PhysicsSimulator(world)
     else:
-        wm_cfg = resolve("quick", "catching", "arm", simulator_name)
-        wm = build_model(
-            simulator_name, frame_shape=world.frame_shape, motor_dim=world.action_dim, **wm_cfg.model.kwargs
-        ).to(device)
-        simulator, scorer = WorldModelSimulator(wm), "catch_predictor"
+        wm = build_model(simulator_name, frame_shape=world.frame_shape, motor_dim=world.action_dim, **cfg.model.kwargs)
+        simulator, scorer = WorldModelSimulator(wm.to(device)), "catch_predictor"
     if scorer == "catch_predictor":
         predictor = CatchPredictor(
             world.frame_shape, channels=list(cs.channels), feature_dim=cs.feature_dim, hidden_dim=cs.hidden_dim
         ).to(device)
-    policy = Policy(
-        world.frame_shape, channels=list(ps.channels), feature_dim=ps.feature_dim, hidden_dim=ps.hidden_dim
-    ).to(device)
-    trainer = PolicyTrainer(
-        policy,
-        simulator,
-        catching.hold_command(world.params),
-        world.params.episode_steps,
-        catch_predictor=predictor,
-        scorer=scorer,
-        soft_catch_fn=world.soft_catch_score,
-        segment_steps=ps.segment_steps,
-        action_reg=ps.action_reg,
-        objective=ps.objective,
-    ).to(device)
+    trainer = catching.policy_trainer(ps, world, simulator, predictor, scorer, device)
     starts = catching.episode_starts(world, ps.batch_size, 0, cfg.data.n_observed)
-    return trainer, (starts.frames.to(device), starts.states.to(device), cfg.data.n_observed), cfg.train.grad_clip
+    return trainer, (starts.frames.to(device), starts.states.to(device), cfg.data.n_observed), ps.grad_clip
 
 
 def build_job(job: str, device):

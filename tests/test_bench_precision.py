@@ -92,3 +92,25 @@ def test_replay_benchmark_times_each_world_model_in_both_precisions():
         assert r["episodes_replayed"] == 10  # 4 exploratory, 4 re-drawn balls, 2 ball removed
         assert r["float32_s"] > 0 and r["bfloat16_s"] > 0
         assert r["rel_mse_diff"] < 1e-2, r  # the same replay to bfloat16's rounding
+
+
+@pytest.mark.parametrize("simulator", ["physics", "vae_lstm"])
+def test_policy_jobs_time_the_policy_the_quick_preset_trains(monkeypatch, simulator):
+    """The policy jobs build their trainer with the policy stage's own `policy_trainer`, from the
+    settings of that simulator's runs: the leaky frame-skip policy, the smoothness term (the world
+    models' 10, the physics baseline's 0), the stage's gradient clip."""
+    import importlib
+
+    import torch
+
+    from nfwm.config import resolve
+    from nfwm.experiments import catching
+
+    monkeypatch.syspath_prepend(str(BENCH))
+    build_job = importlib.import_module("precision").build_job
+    trainer, (frames, states, n_observed), clip = build_job(f"policy/{simulator}", torch.device("cpu"))
+    ps = catching.settings(resolve("quick", "catching", "arm", simulator)).policy
+    assert trainer.policy.hparams["frame_skip"] is True and ps.frame_skip
+    assert trainer.smoothness_reg == ps.smoothness_reg == (0.0 if simulator == "physics" else 10.0)
+    assert clip == ps.grad_clip and frames.shape[0] == states.shape[0] == ps.batch_size
+    assert (trainer.scorer == "catch_predictor") == (simulator != "physics")

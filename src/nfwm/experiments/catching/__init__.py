@@ -88,6 +88,7 @@ from .policy import (
     policy_kwargs,
     policy_stage,
     policy_summary,
+    policy_trainer,
     restart_choice,
 )
 from .predictor import auc, catch_accuracy, catch_predictor_config, catch_predictor_stage
@@ -142,6 +143,7 @@ __all__ = [
     "imagined_catch_prob",
     "policy_diagnostics",
     "policy_kwargs",
+    "policy_trainer",
     "predictor_episodes",
     "replay",
     "restart_choice",

@@ -30,6 +30,27 @@ def policy_kwargs(ps: PolicySettings) -> dict:
     return kwargs
 
 
+def policy_trainer(ps: PolicySettings, world, simulator, predictor, scorer: str, device) -> PolicyTrainer:
+    """A fresh policy of the settings and its trainer through `simulator`, scored by `scorer`, as the
+    policy stage trains it (bench/precision.py times the same). The policy's weights come from
+    torch's global RNG: the caller seeds it."""
+    policy = Policy(world.frame_shape, **policy_kwargs(ps)).to(device)
+    return PolicyTrainer(
+        policy,
+        simulator,
+        hold_command(world.params),
+        world.params.episode_steps,
+        catch_predictor=predictor,
+        scorer=scorer,
+        soft_catch_fn=world.soft_catch_score,
+        segment_steps=ps.segment_steps,
+        action_reg=ps.action_reg,
+        objective=ps.objective,
+        smoothness_reg=ps.smoothness_reg,
+        soft_catch_log_fn=world.soft_catch_log_score,
+    ).to(device)
+
+
 # Settings that choose among the restarts but never change how one restart trains: they stay out
 # of the stages' config, so that a finished run given more restarts (or another rule to choose)
 # keeps its trained restarts and trains only what the new settings add.
@@ -131,7 +152,7 @@ def policy_stage(
     on. With `policy.restart_until_value` a restart trains only while every one before it ended
     under that held-out value. With `policy.plateau_every` a restart ends early where that held-out
     value stopped rising (`fit`'s plateau stop). Returns (its trainer, its directory, a summary per trained restart)."""
-    n_obs, T, hold = cfg.data.n_observed, world.params.episode_steps, hold_command(world.params)
+    n_obs, hold = cfg.data.n_observed, hold_command(world.params)
     precision = resolve_precision(po_cfg.train.precision, torch.device(device))  # the training steps'
     start_views = starts_of(world, starts, n_obs)
     select = episode_starts(world, ps.selection_starts, derive_seed(cfg.seed, "policy_select"), n_obs)
@@ -173,21 +194,7 @@ def policy_stage(
     for r in range(ps.restarts):
         tags = ("policy", "init") if r == 0 else ("policy", "init", f"restart{r}")
         torch.manual_seed(derive_seed(cfg.seed, *tags))
-        policy = Policy(world.frame_shape, **policy_kwargs(ps)).to(device)
-        trainer = PolicyTrainer(
-            policy,
-            simulator,
-            hold,
-            T,
-            catch_predictor=predictor,
-            scorer=scorer,
-            soft_catch_fn=world.soft_catch_score,
-            segment_steps=ps.segment_steps,
-            action_reg=ps.action_reg,
-            objective=ps.objective,
-            smoothness_reg=ps.smoothness_reg,
-            soft_catch_log_fn=world.soft_catch_log_score,
-        ).to(device)
+        trainer = policy_trainer(ps, world, simulator, predictor, scorer, device)
         initial = real_rate(trainer)  # the untrained policy (fit's curve starts after step 1)
         log = train(r, trainer, early or None)
         value = None if early else held_out_value(trainer)
