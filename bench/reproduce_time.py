@@ -60,9 +60,14 @@ def _sweep_log(runs: Path) -> list[dict]:
     return [json.loads(line) for line in (runs / "sweep.jsonl").read_text().splitlines() if line.strip()]
 
 
+def _ends(records: list[dict], status: str) -> list[dict]:
+    """The end records of the runs of a sweep log that ended with `status` ("done", "interrupted")."""
+    return [r for r in records if r["event"] == "end" and r.get("status") == status]
+
+
 def _finished(log: list[dict]) -> dict:
     """{run key: its end record} of the runs of a sweep log that finished."""
-    return {r["run"]: r for r in log if r["event"] == "end" and r.get("status") == "done"}
+    return {r["run"]: r for r in _ends(log, "done")}
 
 
 def _results(value):
@@ -109,15 +114,13 @@ def against(runs: Path, other: Path) -> dict:
 def _parts(log: list[dict]) -> list[dict]:
     """The sweeps of one runs directory, in order: a grid stopped and run again has several. Each
     spans from its first run start to its sweep end (or, if it has none, its last record)."""
-    parts, current = [], None
+    parts = []
     for r in log:
-        if r["event"] == "sweep_start" or current is None:
-            current = {"records": []}
-            parts.append(current)
-        current["records"].append(r)
+        if r["event"] == "sweep_start" or not parts:
+            parts.append([])
+        parts[-1].append(r)
     out = []
-    for p in parts:
-        recs = p["records"]
+    for recs in parts:
         starts = [r for r in recs if r["event"] == "start"]
         ends = [r for r in recs if r["event"] == "sweep_end"]
         last = ends[-1] if ends else recs[-1]
@@ -126,8 +129,8 @@ def _parts(log: list[dict]) -> list[dict]:
                 "started": (starts or recs)[0]["time"],
                 "span_s": round(_time(last) - _time(starts[0]), 1) if starts else 0.0,
                 "ended_by_sweep_end": bool(ends),
-                "runs_finished": sum(1 for r in recs if r["event"] == "end" and r.get("status") == "done"),
-                "runs_stopped": sum(1 for r in recs if r["event"] == "end" and r.get("status") == "interrupted"),
+                "runs_finished": len(_ends(recs, "done")),
+                "runs_stopped": len(_ends(recs, "interrupted")),
             }
         )
     return out
@@ -152,7 +155,7 @@ def main() -> None:
     complete = bool(parts) and parts[-1]["ended_by_sweep_end"] and any(p["span_s"] for p in parts)
     sweep_wall = round(sum(p["span_s"] for p in parts), 1) if complete else None
     wall = None if args.wall_s is None else round(sum(args.wall_s), 1)
-    interrupted = [r for r in log if r["event"] == "end" and r.get("status") == "interrupted"]
+    interrupted_s = sum((r["wall_s"] for r in _ends(log, "interrupted")), 0.0)
     per = defaultdict(lambda: {"runs": 0, "run_s": 0.0, "phases_s": defaultdict(float)})
     groups = defaultdict(lambda: {"runs": 0, "run_s": 0.0})
     totals = defaultdict(float)
@@ -178,8 +181,8 @@ def main() -> None:
         "parts": parts,
         "end_to_end_wall_s": wall,
         "outside_sweep_s": None if wall is None or sweep_wall is None else round(wall - sweep_wall, 1),
-        "summed_run_s": round(totals["run"] + sum(r["wall_s"] for r in interrupted), 1),
-        "interrupted_s": round(sum((r["wall_s"] for r in interrupted), 0.0), 1),
+        "summed_run_s": round(totals["run"] + interrupted_s, 1),
+        "interrupted_s": round(interrupted_s, 1),
         "shares": {k: round(totals[k] / totals["run"], 3) for k in ("data", "training", "analysis", "rest")}
         if totals["run"]
         else None,
