@@ -89,13 +89,14 @@ def _world_model_job(experiment: str, world_name: str, model_name: str, device):
     return model, (frames, motors, cfg.data.n_observed), cfg.train.grad_clip
 
 
-def _catching_parts(device):
-    cfg = resolve("quick", "catching", "arm", "physics")
+def _catching_parts(model: str):
+    """The quick preset's config of `model`'s catching runs, its catching settings and the arm world."""
+    cfg = resolve("quick", "catching", "arm", model)
     return cfg, catching.settings(cfg), make_world("arm", **cfg.data.world)
 
 
 def _catch_predictor_job(device):
-    cfg, s, world = _catching_parts(device)
+    cfg, s, world = _catching_parts("physics")
     cs = s.catch_predictor
     torch.manual_seed(0)
     model = CatchPredictor(
@@ -109,8 +110,7 @@ def _catch_predictor_job(device):
 def _policy_job(simulator_name: str, device):
     """The policy stage's trainer as the quick preset builds it for this simulator's runs (the
     physics baseline's own policy settings, the world models' theirs) and one batch of starts."""
-    cfg = resolve("quick", "catching", "arm", simulator_name)
-    s, world = catching.settings(cfg), make_world("arm", **cfg.data.world)
+    cfg, s, world = _catching_parts(simulator_name)
     ps, cs = s.policy, s.catch_predictor
     torch.manual_seed(0)
     predictor, scorer = None, s.physics_scorer
